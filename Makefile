@@ -1,0 +1,37 @@
+# The few verbs a newcomer needs. `make demo` and `make test` are the README's quick start.
+PY      ?= python3
+VENV    ?= .venv
+BIN     := $(VENV)/bin
+RUN     ?= runs/demo
+DEMO    ?= demo
+
+.PHONY: setup demo test test-all lint format bench clean
+
+$(BIN)/navgpt2: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	# one pip call, torch pinned inside pyproject (an unpinned torch pulls a multi-GB CUDA build)
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $@
+
+setup: $(BIN)/navgpt2
+
+# demo world -> extract (all splits) -> train the policy -> evaluate on val_unseen
+demo: setup
+	$(BIN)/navgpt2 demo --out $(DEMO) --run $(RUN)
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+lint: setup
+	$(BIN)/ruff check . && $(BIN)/ruff format --check .
+
+format: setup
+	$(BIN)/ruff format . && $(BIN)/ruff check --fix .
+
+bench: setup
+	$(BIN)/python benchmarks/bench_policy.py
+	$(BIN)/python benchmarks/bench_extract.py
+
+clean:
+	rm -rf $(DEMO) runs

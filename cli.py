@@ -1,0 +1,96 @@
+"""navgpt2 command line: parse options, build a config, call one function, print the result.
+
+Heavy modules (torch, transformers) are imported inside the commands so that `--help` and the data commands
+start fast. Every bad input surfaces as one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from pipeline.errors import InputError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False)
+DEMO_DIR = Path("demo")
+
+DataDirOpt = Annotated[Path, typer.Option("--data-dir", help="R2R-layout data dir (connectivity/, annotations/)")]
+
+
+def _cli(fn):
+    """Turn InputError into `error: <file>: <what>` on stderr with exit code 2, never a traceback."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+        try:
+            return fn(*args, **kwargs)
+        except InputError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+@app.command()
+@_cli
+def candidates(
+    scan: Annotated[str, typer.Option(help="scan id")],
+    output: Annotated[Path, typer.Option(help="JSON file to write")],
+    data_dir: DataDirOpt = DEMO_DIR,
+) -> None:
+    """Write every included viewpoint's navigable candidates (MatterSim + DUET order) as JSON."""
+    from pipeline.candidates import scan_candidates
+    from pipeline.datadir import DataDir
+    from pipeline.jsonio import atomic_write_json
+
+    data = DataDir(data_dir)
+    if not data.has_scan(scan):
+        raise InputError(data.connectivity_path(scan), f"unknown scan {scan!r}")
+    cands = scan_candidates(data.graph(scan))
+    rows = {
+        vp: [
+            {"viewpoint": c.viewpoint, "view_index": c.view_index, "heading": c.heading_rad, "elevation": c.elevation_rad, "distance": c.distance_m}
+            for c in cs
+        ]
+        for vp, cs in cands.items()
+    }
+    atomic_write_json(output, rows)
+    typer.echo(f"{scan}: {len(cands)} viewpoints, {sum(map(len, cands.values()))} candidates -> {output}")
+
+
+@app.command()
+@_cli
+def evaluate(
+    split: Annotated[str, typer.Option(help="split to score")] = "val_unseen",
+    data_dir: DataDirOpt = DEMO_DIR,
+    predictions: Annotated[Path | None, typer.Option(help="predictions JSON (R2R leaderboard format or variants)")] = None,
+    output: Annotated[Path | None, typer.Option(help="metrics JSON to write")] = None,
+    allow_partial: Annotated[bool, typer.Option(help="score the episodes present, report the missing")] = False,
+) -> None:
+    """Score a predictions file (or, with --checkpoint, a trained policy) on a split."""
+    from pipeline.datadir import DataDir
+    from pipeline.jsonio import atomic_write_json
+    from policy.evaluate import format_table, score_trajectories
+    from policy.predictions import read_predictions
+
+    data = DataDir(data_dir)
+    episodes = data.episodes(split)
+    if predictions is None:
+        raise InputError("--predictions", "give a predictions file to score")
+    trajs, missing = read_predictions(predictions, episodes, data.graph, allow_partial=allow_partial)
+    report = score_trajectories(split, trajs, episodes, data, missing)
+    if output is not None:
+        atomic_write_json(output, report.to_json())
+    typer.echo(format_table(report))
+    if missing:
+        typer.echo(f"{len(missing)} episodes had no prediction and were not scored")
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,187 @@
+"""The worker side of extraction: one unit = one zarr chunk of view rows or instruction-token rows.
+
+A unit reads its rows' keys from the store and the instruction texts from `_pending.json`, runs the frozen VLM
+and writes its chunk, then its `done` flag. The model is loaded once per process (`_worker_state`). Units run
+in this process or as tasks of a dask.distributed cluster; both paths call `run_unit`, so the bytes are the
+same (dask workers run torch with one thread each).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.candidates import viewpoint_candidates
+from pipeline.datadir import DataDir
+from pipeline.errors import InputError
+from pipeline.jsonio import read_json
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class WorkerContext:
+    store: str
+    backbone_dir: str
+    dtype: str
+    device: str
+    images: str
+    data_dir: str
+    query_text: str
+    batch_size: int
+
+
+def make_source(images: str, data_dir: str | Path):
+    """The image source named by `--images`: demo renderer, image dir, HDF5 or LMDB features."""
+    from pipeline import images as img
+
+    if images == "demo":
+        from pipeline.demo.render import DemoRenderer
+
+        return img.RendererSource(DemoRenderer(Path(data_dir)).render)
+    path = Path(images)
+    if path.suffix in (".h5", ".hdf5"):
+        return img.HDF5FeatureSource(path)
+    if path.suffix == ".lmdb":
+        return img.LMDBFeatureSource(path)
+    if path.is_dir():
+        return img.ImageDirSource(path)
+    raise InputError(path, "expected 'demo', a directory of view images, an .h5/.hdf5 or an .lmdb feature file")
+
+
+def source_fingerprint(images: str, data_dir: str | Path) -> dict:
+    src = make_source(images, data_dir)
+    return {"kind": src.kind, "fingerprint": src.fingerprint()}
+
+
+@cache
+def _worker_state(ctx: WorkerContext):
+    """Model, image source, data dir and plan, loaded once per process."""
+    import torch
+
+    from pipeline import vlm
+
+    dtype = torch.bfloat16 if ctx.dtype == "bf16" else torch.float32
+    model = vlm.FrozenVLM.load(Path(ctx.backbone_dir), device=ctx.device, dtype=dtype)
+    plan = read_json(Path(ctx.store) / "_pending.json")
+    return model, make_source(ctx.images, ctx.data_dir), DataDir(ctx.data_dir), plan
+
+
+def _open(ctx: WorkerContext):
+    import zarr
+
+    return zarr.open_group(ctx.store, mode="r+", use_consolidated=False)
+
+
+def _view_unit(ctx: WorkerContext, chunk: int) -> int:
+    model, source, data, plan = _worker_state(ctx)
+    g = _open(ctx)
+    lat = g["views/latents"]
+    cs = lat.chunks[0]
+    lo = max(chunk * cs, plan["views_before"])
+    hi = min((chunk + 1) * cs, lat.shape[0])
+    keys = [tuple(k) for k in plan["views"][lo - plan["views_before"] : hi - plan["views_before"]]]
+    pixels, feats = [], []
+    k = 0
+    while k < len(keys):
+        scan, vp = keys[k][0], keys[k][1]
+        j = k
+        while j < len(keys) and keys[j][0] == scan and keys[j][1] == vp:
+            j += 1
+        all_ix = sorted({c.view_index for c in viewpoint_candidates(data.graph(scan), vp)})
+        batch = source.load(scan, vp, all_ix)
+        pick = [all_ix.index(int(key[2])) for key in keys[k:j]]
+        if batch.vit_features is not None:
+            feats.extend(batch.vit_features[pick])
+        else:
+            pixels.extend(batch.pixels[pick])
+        k = j
+    out = []
+    for b in range(0, len(keys), ctx.batch_size):
+        if feats:
+            x = np.stack(feats[b : b + ctx.batch_size])
+            out.append(model.view_latents(vit_features=x, query_text=ctx.query_text))
+        else:
+            x = model.preprocess(list(pixels[b : b + ctx.batch_size]))
+            out.append(model.view_latents(x, query_text=ctx.query_text))
+    lat[lo:hi] = np.concatenate([o.float().cpu().numpy() for o in out]).astype(np.float16)
+    g["views/done"][chunk] = plan["epoch"]
+    return hi - lo
+
+
+def _token_unit(ctx: WorkerContext, chunk: int) -> int:
+    model, _, _, plan = _worker_state(ctx)
+    g = _open(ctx)
+    tok = g["instructions/latents"]
+    cs = tok.chunks[0]
+    t0 = plan["tokens_before"]
+    lo = max(chunk * cs, t0)
+    hi = min((chunk + 1) * cs, tok.shape[0])
+    instr = plan["instructions"]
+    starts = t0 + np.concatenate([[0], np.cumsum([n for _, _, n in instr])])  # [n_new + 1]
+    first = int(np.searchsorted(starts, lo, side="right")) - 1
+    last = int(np.searchsorted(starts, hi, side="left"))
+    todo = instr[first:last]
+    rows = []
+    for b in range(0, len(todo), ctx.batch_size):
+        part = todo[b : b + ctx.batch_size]
+        for (iid, _, n), lat in zip(part, model.instruction_latents([t for _, t, _ in part]), strict=True):
+            if lat.shape[0] != n:
+                raise InputError(ctx.store, f"instruction {iid}: {lat.shape[0]} latent tokens, planned {n} (tokenizer changed?)")
+            rows.append(lat.float().cpu().numpy())
+    block = np.concatenate(rows)  # tokens starts[first] .. starts[last]
+    a = lo - int(starts[first])
+    tok[lo:hi] = block[a : a + (hi - lo)].astype(np.float16)
+    g["instructions/done"][chunk] = plan["epoch"]
+    return 0
+
+
+def run_unit(unit, ctx: WorkerContext) -> int:
+    """Compute and write one unit; returns the number of views it wrote (0 for token units)."""
+    return _view_unit(ctx, unit.chunk) if unit.kind == "views" else _token_unit(ctx, unit.chunk)
+
+
+def _dask_unit(unit, ctx: WorkerContext) -> int:
+    import torch
+
+    torch.set_num_threads(1)
+    return run_unit(unit, ctx)
+
+
+def run_units(units, ctx: WorkerContext, *, workers: int, scheduler: str | None, total_views: int) -> None:
+    """All units, in this process or on dask, with a progress bar in views/s."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    if not units:
+        return
+    t0 = time.perf_counter()
+    done_views = 0
+    columns = (TextColumn("extract"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"), TimeRemainingColumn())
+    with Progress(*columns, transient=True) as bar:
+        task = bar.add_task("units", total=len(units), rate="")
+
+        def tick(n_views: int) -> None:
+            nonlocal done_views
+            done_views += n_views
+            bar.update(task, advance=1, rate=f"{done_views / max(time.perf_counter() - t0, 1e-9):.0f} views/s")
+
+        if workers == 0 and scheduler is None:
+            for u in units:
+                tick(run_unit(u, ctx))
+            return
+        from dask.distributed import Client, LocalCluster, as_completed
+
+        cluster = None if scheduler else LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+        try:
+            with Client(scheduler or cluster) as client:
+                futures = client.map(_dask_unit, units, ctx=ctx, pure=False)
+                for f in as_completed(futures):
+                    tick(f.result())
+        finally:
+            if cluster is not None:
+                cluster.close()

@@ -1,0 +1,64 @@
+"""Manifests: what produced an artifact, from which inputs, with which shapes — so consumers can refuse a mismatch."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import InputError
+
+CODE_VERSION = "0.1.0"
+
+
+def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def text_sha256(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def code_version() -> str:
+    """Package version plus the git commit when run from a checkout (never fails)."""
+    try:
+        rev = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=5
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        rev = ""
+    return f"{CODE_VERSION}+{rev}" if rev else CODE_VERSION
+
+
+def backbone_fingerprint(backbone_dir: str | Path, name: str) -> dict[str, Any]:
+    """Name, family, widths and hashes of a saved HF InstructBLIP directory, read without loading the model."""
+    backbone_dir = Path(backbone_dir)
+    cfg_path = backbone_dir / "config.json"
+    try:
+        cfg = json.loads(cfg_path.read_text())
+        text = cfg["text_config"]
+    except (OSError, ValueError, KeyError) as e:
+        raise InputError(cfg_path, f"not an InstructBLIP config ({type(e).__name__}: {e})") from None
+    family = "t5" if text.get("model_type") == "t5" else "llama"
+    d_model = int(text["d_model"] if family == "t5" else text["hidden_size"])
+    weights = sorted(backbone_dir.glob("*.safetensors"))
+    if not weights:
+        raise InputError(backbone_dir, "no *.safetensors weight files in the backbone directory")
+    h = hashlib.sha256()
+    for w in weights:
+        h.update(w.name.encode())
+        h.update(file_sha256(w).encode())
+    return {
+        "name": name,
+        "family": family,
+        "d_model": d_model,
+        "vision_hidden": int(cfg.get("vision_config", {}).get("hidden_size", 0)),
+        "config_hash": file_sha256(cfg_path)[:16],
+        "weights_hash": h.hexdigest()[:16],
+    }

@@ -1,0 +1,110 @@
+"""The navigation environment over cached latents: R2R episodes on the scan graphs, observations from the store.
+
+No simulator: candidates come from `pipeline.candidates` (MatterSim + DUET geometry) and each candidate's
+visual input is the cached latent of the view in which it is seen. The agent starts at the R2R heading snapped
+to the nearest 30 deg (elevation 0); after a move it faces the view in which the target was seen from the
+previous viewpoint (DUET `make_equiv_action`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.annotations import Episode
+from pipeline.candidates import Candidate, snap_to_view, view_heading_elevation, viewpoint_candidates
+from pipeline.datadir import DataDir
+from pipeline.errors import InputError
+from pipeline.graph import NavGraph
+from pipeline.store import LatentStore
+from policy.graph_map import GraphMap
+
+
+@dataclass
+class EpisodeState:
+    episode: Episode
+    graph: NavGraph
+    viewpoint: str
+    view_index: int  # the view the agent faces
+    path: list[str]  # every viewpoint visited, hops included
+    gmap: GraphMap = field(default_factory=GraphMap)
+    done: bool = False
+
+    @property
+    def heading_rad(self) -> float:
+        return view_heading_elevation(self.view_index)[0]
+
+    @property
+    def elevation_rad(self) -> float:
+        return view_heading_elevation(self.view_index)[1]
+
+
+class NavEnv:
+    """Episodes of one data dir read through one latent store; `blind` zeroes every view latent."""
+
+    def __init__(self, data: DataDir, store: LatentStore, *, blind: bool = False) -> None:
+        self.data = data
+        self.store = store
+        self.blind = blind
+        self._cands: dict[tuple[str, str], tuple[list[Candidate], np.ndarray]] = {}
+
+    def candidates(self, scan: str, vp: str) -> tuple[list[Candidate], np.ndarray]:
+        """The candidates of a viewpoint and the store rows of their views ([C] int64)."""
+        key = (scan, vp)
+        hit = self._cands.get(key)
+        if hit is None:
+            cands = viewpoint_candidates(self.data.graph(scan), vp)
+            try:
+                rows = np.array([self.store.view_row[(scan, vp, c.view_index)] for c in cands], dtype=np.int64)
+            except KeyError:
+                raise InputError(
+                    self.store.path, f"no view latents for scan {scan} viewpoint {vp}; extract a split that covers this scan"
+                ) from None
+            hit = self._cands[key] = (cands, rows)
+        return hit
+
+    def reset(self, episodes: list[Episode]) -> list[EpisodeState]:
+        states = []
+        for ep in episodes:
+            g = self.data.graph(ep.scan)
+            states.append(EpisodeState(ep, g, ep.start, snap_to_view(ep.heading_rad, 0.0), [ep.start]))
+        return states
+
+    def view_latents(self, rows: np.ndarray) -> np.ndarray:
+        """[n, 32, d] float16 latents (zeros when blind)."""
+        if self.blind:
+            return np.zeros((len(rows), 32, self.store.d_model), dtype=np.float16)
+        return self.store.view_latents(rows)
+
+    def move(self, st: EpisodeState, target: str) -> None:
+        """Walk to `target` along the partial-graph shortest path; face the view it was seen in."""
+        hops = st.gmap.path(st.viewpoint, target)
+        prev = st.path[-1] if len(hops) == 1 else hops[-2]
+        cands, _ = self.candidates(st.episode.scan, prev)
+        st.view_index = next(c.view_index for c in cands if c.viewpoint == target)
+        st.path.extend(hops)
+        st.viewpoint = target
+
+
+def expert_action(st: EpisodeState, node_ids: list[str]) -> int:
+    """DUET `_teacher_action`: 0 (STOP) at the goal, else the unvisited node v minimising d(cur, v) + d(v, goal).
+
+    `node_ids` are the graph-batch nodes after STOP (index k -> batch node k + 1); distances are full-graph
+    geodesics; the first index wins ties.
+    """
+    goal = st.episode.goal
+    if st.viewpoint == goal:
+        return 0
+    g = st.graph
+    d = g.distances
+    cur, gi = g.index[st.viewpoint], g.index[goal]
+    best, best_d = -1, np.inf
+    for k, vp in enumerate(node_ids):
+        if vp in st.gmap.visited_step:
+            continue
+        j = g.index[vp]
+        cost = d[cur, j] + d[j, gi]
+        if cost < best_d:
+            best, best_d = k + 1, cost
+    return best if best > 0 else 0

@@ -1,0 +1,171 @@
+"""Transformer building blocks of the graph policy: attention, the GASA bias, post-LN and pre-LN layers, heads.
+
+Follows DUET (cshizhe/VLN-DUET, map_nav_src/models/vilmodel.py) and NavGPT-2 (GengzeZhou/NavGPT-2,
+map_nav_src/models/NavGPT_model.py, ops.py) in structure and numerics: BERT post-LN layers (LayerNorm eps
+1e-12, erf GELU, dropout on attention probabilities and before every residual) for the graph, DETR-style
+pre-LN layers with a final LayerNorm for the panorama encoder (`create_transformer_encoder(...,
+normalize_before=True)`). Deliberate deviations, all for speed and none changing the function computed:
+Q/K/V are one fused Linear; masked keys get a large finite negative bias instead of DUET's -10000 (exact
+zeros after softmax, and no NaN for a fully padded row).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+LN_EPS = 1e-12  # BertLayerNorm eps in DUET / NavGPT-2
+PRE_LN_EPS = 1e-5  # nn.LayerNorm default, used inside DETR-style TransformerEncoderLayer
+MASKED = -1e9  # additive bias of a padded key: exp() underflows to exactly 0 in fp32 and bf16
+
+
+def key_padding_bias(mask: Tensor) -> Tensor:
+    """[B, L] bool (True = real) -> [B, 1, 1, L] float additive bias: 0 for real keys, MASKED for padding."""
+    return torch.zeros(mask.shape, dtype=torch.float32, device=mask.device).masked_fill(~mask, MASKED)[
+        :, None, None
+    ]
+
+
+def graph_attention_bias(distances_m: Tensor, node_mask: Tensor, sprel: nn.Linear) -> Tensor:
+    """GASA bias `w * d + b` on raw metres, one scalar pair shared by all heads and layers: [B, 1, N, N] float.
+
+    DUET `GlobalMapEncoder.sprel_linear = nn.Linear(1, 1)` is applied once to `gmap_pair_dists` and the result
+    is added to the self-attention mask of every `GraphLXRTXLayer` (graph_sprels broadcast over heads).
+    Padded keys get MASKED on top.
+    """
+    bias = distances_m.float() * sprel.weight.reshape(()) + sprel.bias.reshape(())  # [B, N, N]
+    return bias.masked_fill(~node_mask[:, None, :], MASKED)[:, None]
+
+
+def attend(q: Tensor, k: Tensor, v: Tensor, bias: Tensor, dropout_p: float, kernel: str) -> Tensor:
+    """softmax(q k^T / sqrt(dh) + bias) v with dropout on the probabilities: [B, h, Lq, dh].
+
+    q: [B, h, Lq, dh]; k, v: [B, h, Lk, dh]; bias: float, broadcastable to [B, h, Lq, Lk]. kernel "math"
+    is the explicit softmax (scores and softmax in fp32 under bf16 autocast); "sdpa" calls
+    F.scaled_dot_product_attention. At the policy's sizes (<= 60 keys) "math" trains faster on CPU: see
+    benchmarks/bench_model.py.
+    """
+    if kernel == "sdpa":
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=bias.to(q.dtype), dropout_p=dropout_p)
+    scores = torch.matmul(q, k.transpose(-1, -2)).float() * (q.shape[-1] ** -0.5) + bias  # [B, h, Lq, Lk]
+    probs = F.dropout(scores.softmax(dim=-1), p=dropout_p, training=dropout_p > 0.0)
+    return torch.matmul(probs.to(v.dtype), v)
+
+
+def split_heads(x: Tensor, heads: int) -> Tensor:
+    """[B, L, H] -> [B, h, L, H / h]."""
+    b, length, hidden = x.shape
+    return x.view(b, length, heads, hidden // heads).transpose(1, 2)
+
+
+def merge_heads(x: Tensor) -> Tensor:
+    """[B, h, L, dh] -> [B, L, h * dh]."""
+    b, heads, length, dh = x.shape
+    return x.transpose(1, 2).reshape(b, length, heads * dh)
+
+
+class SelfAttention(nn.Module):
+    """Multi-head self-attention with one fused QKV projection and an output projection (no residual)."""
+
+    def __init__(self, hidden: int, heads: int, dropout: float, kernel: str) -> None:
+        super().__init__()
+        self.heads, self.dropout, self.kernel = heads, dropout, kernel
+        self.qkv = nn.Linear(hidden, 3 * hidden)
+        self.out = nn.Linear(hidden, hidden)
+
+    def forward(self, x: Tensor, bias: Tensor) -> Tensor:  # x: [B, L, H]
+        b, length, hidden = x.shape
+        qkv = self.qkv(x).view(b, length, 3, self.heads, hidden // self.heads).permute(2, 0, 3, 1, 4)
+        p = self.dropout if self.training else 0.0
+        return self.out(merge_heads(attend(qkv[0], qkv[1], qkv[2], bias, p, self.kernel)))
+
+
+class CrossAttention(nn.Module):
+    """Queries from the nodes, keys/values precomputed from the instruction (`InstructionMemory`)."""
+
+    def __init__(self, hidden: int, heads: int, dropout: float, kernel: str) -> None:
+        super().__init__()
+        self.heads, self.dropout, self.kernel = heads, dropout, kernel
+        self.query = nn.Linear(hidden, hidden)
+        self.out = nn.Linear(hidden, hidden)
+
+    def forward(self, x: Tensor, keys: Tensor, values: Tensor, bias: Tensor) -> Tensor:
+        q = split_heads(self.query(x), self.heads)  # [B, h, N, dh]
+        p = self.dropout if self.training else 0.0
+        return self.out(merge_heads(attend(q, keys, values, bias, p, self.kernel)))
+
+
+class GraphLayer(nn.Module):
+    """DUET `GraphLXRTXLayer.forward` (post-LN): cross-attention to the instruction, GASA, FFN.
+
+    Without `cross` it is NavGPT-2's `GraphLayer` (the "w/o policy model" ablation): GASA + FFN only.
+    """
+
+    def __init__(self, hidden: int, heads: int, ffn: int, dropout: float, kernel: str, cross: bool) -> None:
+        super().__init__()
+        self.cross = CrossAttention(hidden, heads, dropout, kernel) if cross else None
+        self.cross_norm = nn.LayerNorm(hidden, eps=LN_EPS) if cross else None
+        self.self_attn = SelfAttention(hidden, heads, dropout, kernel)
+        self.self_norm = nn.LayerNorm(hidden, eps=LN_EPS)
+        self.fc1 = nn.Linear(hidden, ffn)
+        self.fc2 = nn.Linear(ffn, hidden)
+        self.ffn_norm = nn.LayerNorm(hidden, eps=LN_EPS)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(
+        self, x: Tensor, kv: tuple[Tensor, Tensor] | None, instr_bias: Tensor, self_bias: Tensor
+    ) -> Tensor:
+        if self.cross is not None:
+            assert kv is not None and self.cross_norm is not None
+            x = self.cross_norm(x + self.drop(self.cross(x, kv[0], kv[1], instr_bias)))
+        x = self.self_norm(x + self.drop(self.self_attn(x, self_bias)))
+        return self.ffn_norm(x + self.drop(self.fc2(F.gelu(self.fc1(x)))))
+
+
+class PanoLayer(nn.Module):
+    """DETR `TransformerEncoderLayer.forward_pre` (normalize_before=True, GELU), as NavGPT-2's pano encoder."""
+
+    def __init__(self, hidden: int, heads: int, ffn: int, dropout: float, kernel: str) -> None:
+        super().__init__()
+        self.attn_norm = nn.LayerNorm(hidden, eps=PRE_LN_EPS)
+        self.attn = SelfAttention(hidden, heads, dropout, kernel)
+        self.ffn_norm = nn.LayerNorm(hidden, eps=PRE_LN_EPS)
+        self.fc1 = nn.Linear(hidden, ffn)
+        self.fc2 = nn.Linear(ffn, hidden)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor, bias: Tensor) -> Tensor:  # x: [B, C, H]
+        x = x + self.drop(self.attn(self.attn_norm(x), bias))
+        return x + self.drop(self.fc2(self.drop(F.gelu(self.fc1(self.ffn_norm(x))))))
+
+
+class ClsHead(nn.Module):
+    """DUET `ClsPrediction`: Linear-ReLU-LayerNorm-Linear -> one value per token."""
+
+    def __init__(self, hidden: int, input_size: int | None = None) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(input_size or hidden, hidden),
+            nn.ReLU(),
+            nn.LayerNorm(hidden, eps=LN_EPS),
+            nn.Linear(hidden, 1),
+        )
+
+    def forward(self, x: Tensor) -> Tensor:  # [..., in] -> [...]
+        return self.net(x).squeeze(-1)
+
+
+def bert_init(module: nn.Module) -> None:
+    """BertPreTrainedModel._init_weights (initializer_range 0.02), applied by DUET/NavGPT-2 `init_weights()`.
+
+    Linear and Embedding weights ~ N(0, 0.02), biases 0, LayerNorm (1, 0). Conv1d keeps PyTorch's default,
+    as in NavGPT-2 (BERT's init does not touch it). sprel Linear(1, 1) is a Linear, so w ~ N(0, 0.02), b = 0.
+    """
+    if isinstance(module, (nn.Linear, nn.Embedding)):
+        nn.init.normal_(module.weight, mean=0.0, std=0.02)
+        if isinstance(module, nn.Linear) and module.bias is not None:
+            nn.init.zeros_(module.bias)
+    elif isinstance(module, nn.LayerNorm):
+        nn.init.ones_(module.weight)
+        nn.init.zeros_(module.bias)
