@@ -18,8 +18,11 @@ from pipeline.errors import InputError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False)
 DEMO_DIR = Path("demo")
+STORE = Path("runs/demo/latents.zarr")
+RUN = Path("runs/demo/policy")
 
 DataDirOpt = Annotated[Path, typer.Option("--data-dir", help="R2R-layout data dir (connectivity/, annotations/)")]
+StoreOpt = Annotated[Path, typer.Option(help="zarr latent store")]
 
 
 def _cli(fn):
@@ -62,6 +65,30 @@ def candidates(
     }
     atomic_write_json(output, rows)
     typer.echo(f"{scan}: {len(cands)} viewpoints, {sum(map(len, cands.values()))} candidates -> {output}")
+
+
+@app.command()
+@_cli
+def extract(
+    split: Annotated[str, typer.Option(help="annotation split to extract (accumulates into --store)")],
+    data_dir: DataDirOpt = DEMO_DIR,
+    store: StoreOpt = STORE,
+    backbone: Annotated[str, typer.Option(help="preset in manifests/backbones.json")] = "tiny",
+    backbone_path: Annotated[Path | None, typer.Option(help="local HF dir of the backbone (else HF cache)")] = None,
+    images: Annotated[str, typer.Option(help="'demo', a view-image dir, or ViT features .h5/.lmdb")] = "demo",
+    workers: Annotated[int, typer.Option(help="dask LocalCluster workers (0: this process)")] = 0,
+    scheduler: Annotated[str | None, typer.Option(help="address of an existing dask scheduler")] = None,
+    device: Annotated[str, typer.Option(help="cpu | cuda")] = "cpu",
+    dtype: Annotated[str, typer.Option(help="compute dtype: bf16 | fp32")] = "bf16",
+    batch_size: Annotated[int, typer.Option(help="views or instructions per forward")] = 64,
+) -> None:
+    """Run the frozen VLM once over the split's candidate views and instructions; cache the latents in zarr."""
+    from pipeline.extract import ExtractConfig, run_extract
+
+    cfg = ExtractConfig(split=split, data_dir=data_dir, store=store, backbone=backbone, backbone_path=backbone_path,
+                        images=images, workers=workers, scheduler=scheduler, device=device, dtype=dtype,
+                        batch_size=batch_size)  # fmt: skip
+    typer.echo(run_extract(cfg).paragraph())
 
 
 @app.command()

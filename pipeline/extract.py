@@ -28,7 +28,7 @@ from pipeline.datadir import DataDir
 from pipeline.errors import InputError
 from pipeline.jsonio import atomic_write_json, read_json
 from pipeline.manifest import backbone_fingerprint, code_version, file_sha256
-from pipeline.prompts import INSTRUCTION_TEMPLATE, NAV_QUERY, view_prompt
+from pipeline.prompts import INSTRUCTION_TEMPLATE, VIEW_QUERY, view_prompt
 from pipeline.store import (
     IDENTITY_KEYS,
     MANIFEST_FILE,
@@ -58,7 +58,7 @@ class ExtractConfig:
     device: str = "cpu"  # "cpu" | "cuda"
     dtype: str = "bf16"  # compute dtype of the frozen VLM ("bf16" uses AMX on this CPU); stored as float16
     batch_size: int = 64  # views or instructions per forward pass
-    query_text: str = NAV_QUERY  # fixed Q-former text input for view latents
+    query_text: str = VIEW_QUERY  # fixed Q-former text input for view latents
 
     def __post_init__(self) -> None:
         if self.workers < 0:

@@ -61,15 +61,26 @@ def source_fingerprint(images: str, data_dir: str | Path) -> dict:
 
 @cache
 def _worker_state(ctx: WorkerContext):
-    """Model, image source, data dir and plan, loaded once per process."""
+    """Model, image source and data dir, loaded once per process."""
     import torch
 
     from pipeline import vlm
 
     dtype = torch.bfloat16 if ctx.dtype == "bf16" else torch.float32
     model = vlm.FrozenVLM.load(Path(ctx.backbone_dir), device=ctx.device, dtype=dtype)
-    plan = read_json(Path(ctx.store) / "_pending.json")
-    return model, make_source(ctx.images, ctx.data_dir), DataDir(ctx.data_dir), plan
+    return model, make_source(ctx.images, ctx.data_dir), DataDir(ctx.data_dir)
+
+
+@cache
+def _read_plan(path: str, stamp: tuple[int, int]) -> dict:
+    """The plan of the extraction under way; keyed by the file's mtime and size, so a new run is re-read."""
+    return read_json(path)
+
+
+def _plan(ctx: WorkerContext) -> dict:
+    path = Path(ctx.store) / "_pending.json"
+    st = path.stat()
+    return _read_plan(str(path), (st.st_mtime_ns, st.st_size))
 
 
 def _open(ctx: WorkerContext):
@@ -79,7 +90,7 @@ def _open(ctx: WorkerContext):
 
 
 def _view_unit(ctx: WorkerContext, chunk: int) -> int:
-    model, source, data, plan = _worker_state(ctx)
+    (model, source, data), plan = _worker_state(ctx), _plan(ctx)
     g = _open(ctx)
     lat = g["views/latents"]
     cs = lat.chunks[0]
@@ -105,7 +116,7 @@ def _view_unit(ctx: WorkerContext, chunk: int) -> int:
     for b in range(0, len(keys), ctx.batch_size):
         if feats:
             x = np.stack(feats[b : b + ctx.batch_size])
-            out.append(model.view_latents(vit_features=x, query_text=ctx.query_text))
+            out.append(model.view_latents(None, query_text=ctx.query_text, vit_features=x))
         else:
             x = model.preprocess(list(pixels[b : b + ctx.batch_size]))
             out.append(model.view_latents(x, query_text=ctx.query_text))
@@ -115,7 +126,7 @@ def _view_unit(ctx: WorkerContext, chunk: int) -> int:
 
 
 def _token_unit(ctx: WorkerContext, chunk: int) -> int:
-    model, _, _, plan = _worker_state(ctx)
+    (model, _, _), plan = _worker_state(ctx), _plan(ctx)
     g = _open(ctx)
     tok = g["instructions/latents"]
     cs = tok.chunks[0]

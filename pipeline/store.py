@@ -41,6 +41,7 @@ MANIFEST_FILE = "manifest.json"
 IDENTITY_KEYS = ("backbone", "prompts", "compute_dtype", "image_source", "schema_version")
 
 warnings.filterwarnings("ignore", message="Consolidated metadata is currently not part", module="zarr")
+warnings.filterwarnings("ignore", message="Object at .* is not recognized as a component", module="zarr")
 
 
 def view_chunk_rows(d_model: int) -> int:

@@ -273,6 +273,32 @@ def _add_nav_tokens(model: Any, tokenizer: Any, family: str) -> list[int]:
     return new_ids
 
 
+def _marker_span(ids: Sequence[int], inst_ids: Sequence[int], text: str) -> tuple[int, int]:
+    """Positions of the one `[INST]` and the one `[/INST]` in a tokenised navigation prompt."""
+    ids = list(ids)
+    starts = [i for i, t in enumerate(ids) if t == inst_ids[0]]
+    ends = [i for i, t in enumerate(ids) if t == inst_ids[1]]
+    if len(starts) != 1 or len(ends) != 1 or ends[0] < starts[0]:
+        raise ValueError(f"instruction must not contain {prompts.INST_START}/{prompts.INST_END}: {text!r}")
+    return starts[0], ends[0]
+
+
+def instruction_token_counts(backbone_dir: str | Path, instructions: Sequence[str]) -> list[int]:
+    """How many latent rows each instruction gets (tokens strictly between the markers), from the tokenizer alone,
+    so that extraction can plan the ragged store's offsets before any model is loaded."""
+    tokenizer = AutoTokenizer.from_pretrained(Path(backbone_dir), local_files_only=True)
+    tokenizer.add_tokens(
+        [AddedToken(t, special=True, normalized=False) for t in prompts.NAV_TOKENS], special_tokens=True
+    )
+    inst_ids = tokenizer.convert_tokens_to_ids([prompts.INST_START, prompts.INST_END])
+    enc = tokenizer([prompts.instruction_prompt(s) for s in instructions])["input_ids"]
+    counts = []
+    for ids, text in zip(enc, instructions, strict=True):
+        s, e = _marker_span(ids, inst_ids, text)
+        counts.append(e - s - 1)
+    return counts
+
+
 class _DropUntiedWarning(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
         return "present in the checkpoints with different values" not in record.getMessage()
@@ -453,17 +479,7 @@ class FrozenVLM:
     def _marker_spans(
         self, enc: Sequence[Sequence[int]], instructions: Sequence[str]
     ) -> list[tuple[int, int]]:
-        spans = []
-        for ids, text in zip(enc, instructions, strict=True):
-            ids = list(ids)
-            starts = [i for i, t in enumerate(ids) if t == self.inst_ids[0]]
-            ends = [i for i, t in enumerate(ids) if t == self.inst_ids[1]]
-            if len(starts) != 1 or len(ends) != 1 or ends[0] < starts[0]:
-                raise ValueError(
-                    f"instruction must not contain {prompts.INST_START}/{prompts.INST_END}: {text!r}"
-                )
-            spans.append((starts[0], ends[0]))
-        return spans
+        return [_marker_span(ids, self.inst_ids, text) for ids, text in zip(enc, instructions, strict=True)]
 
     @torch.inference_mode()
     def instruction_latents(self, instructions: Sequence[str]) -> list[torch.Tensor]:

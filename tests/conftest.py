@@ -61,3 +61,34 @@ def line_dir(tmp_path: Path) -> Path:
     ]
     (ann / "R2R_val.json").write_text(json.dumps(episodes))
     return tmp_path
+
+
+@pytest.fixture(scope="session")
+def tiny_backbone(tmp_path_factory) -> Path:
+    """The `tiny` InstructBLIP, built once per test session (a few seconds) and loaded with `from_pretrained`."""
+    from pipeline.vlm import build_tiny_backbone
+
+    return build_tiny_backbone(tmp_path_factory.mktemp("backbone") / "tiny", seed=0)
+
+
+def write_feature_world(root: Path, vision_hidden: int = 96, n_patches: int = 257) -> Path:
+    """Scan 'zig' of 6 viewpoints with train and val_seen episodes, and random ViT features as HDF5."""
+    import h5py
+    import numpy as np
+
+    nodes = {f"v{i}": (2.0 * np.cos(i), 2.0 * np.sin(i) + i, 1.5) for i in range(6)}
+    edges = [(f"v{i}", f"v{i + 1}") for i in range(5)] + [("v0", "v2"), ("v3", "v5")]
+    write_scan(root, "zig", nodes, edges)
+    ann = root / "annotations"
+    ann.mkdir(exist_ok=True)
+    texts = ["walk past the sofa and stop", "turn left at the red lamp, then wait by the door", "go up"]
+    train = [{"distance": 5.0, "scan": "zig", "path_id": k, "path": [f"v{j}" for j in range(k % 2, 4)],
+              "heading": 0.3 * k, "instructions": [f"{t} {k}" for t in texts]} for k in range(4)]  # fmt: skip
+    val = [{**e, "path_id": 100 + e["path_id"], "instructions": [t.upper() for t in e["instructions"]]} for e in train[:2]]
+    (ann / "R2R_train.json").write_text(json.dumps(train))
+    (ann / "R2R_val_seen.json").write_text(json.dumps(val))
+    rng = np.random.default_rng(0)
+    with h5py.File(root / "feats.h5", "w") as f:
+        for vp in nodes:
+            f[f"zig_{vp}"] = rng.standard_normal((36, n_patches, vision_hidden)).astype(np.float32)
+    return root
