@@ -40,6 +40,25 @@ def _cli(fn):
     return wrapper
 
 
+@app.command("demo-world")
+@_cli
+def demo_world(
+    out: Annotated[Path, typer.Option(help="data dir to write")] = DEMO_DIR,
+    seed: Annotated[int, typer.Option(help="world seed (same seed -> byte-identical files)")] = 0,
+    size: Annotated[str, typer.Option(help="default | tiny")] = "default",
+    preview: Annotated[Path | None, typer.Option(help="also write floor-plan and view PNGs here")] = None,
+) -> None:
+    """Generate the embedded demo world: houses, viewpoints, R2R episodes, stage-1 reasoning data."""
+    from pipeline.demo import generate_world
+    from pipeline.demo.preview import write_previews
+
+    if size not in ("default", "tiny"):
+        raise InputError("--size", f"expected default or tiny, got {size!r}")
+    typer.echo(str(generate_world(out, seed=seed, size=size)))
+    if preview is not None:
+        typer.echo(f"{len(write_previews(out, preview))} previews -> {preview}")
+
+
 @app.command()
 @_cli
 def candidates(

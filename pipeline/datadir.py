@@ -34,7 +34,13 @@ class DataDir:
         """Scans listed in `scans.txt` (each must have a file), else every connectivity file present."""
         listing = self.connectivity_dir / "scans.txt"
         if listing.exists():
-            names = tuple(s.strip() for s in listing.read_text().splitlines() if s.strip())
+            try:
+                text = listing.read_bytes().decode("utf-8")
+            except UnicodeDecodeError as e:
+                raise InputError(listing, f"not UTF-8 text (byte {e.start})") from None
+            except OSError as e:
+                raise InputError(listing, f"cannot read file ({e.strerror})") from None
+            names = tuple(s.strip() for s in text.splitlines() if s.strip())
             for line, scan in enumerate(names, 1):
                 if not self.connectivity_path(scan).is_file():
                     raise InputError(listing, f"scan {scan} has no file {self.connectivity_path(scan).name}", record=f"line {line}")

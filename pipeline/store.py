@@ -77,7 +77,7 @@ class LatentStore:
             attrs = dict(self.group.attrs)
         except Exception as e:  # zarr raises many types for corrupt metadata
             raise InputError(self.path, f"unreadable zarr store ({type(e).__name__}: {e})") from None
-        if "pending" in attrs:
+        if "pending" in attrs or (self.path / "_pending.json").exists():  # the file outlives the attribute
             raise InputError(
                 self.path, "an extraction into this store was interrupted; re-run the same `navgpt2 extract` command to finish it"
             )

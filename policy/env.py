@@ -28,6 +28,7 @@ class EpisodeState:
     viewpoint: str
     view_index: int  # the view the agent faces
     path: list[str]  # every viewpoint visited, hops included
+    views: list[int] = field(default_factory=list)  # the view faced on arrival at each `path` entry
     gmap: GraphMap = field(default_factory=GraphMap)
     done: bool = False
 
@@ -68,7 +69,8 @@ class NavEnv:
         states = []
         for ep in episodes:
             g = self.data.graph(ep.scan)
-            states.append(EpisodeState(ep, g, ep.start, snap_to_view(ep.heading_rad, 0.0), [ep.start]))
+            view = snap_to_view(ep.heading_rad, 0.0)
+            states.append(EpisodeState(ep, g, ep.start, view, [ep.start], [view]))
         return states
 
     def view_latents(self, rows: np.ndarray) -> np.ndarray:
@@ -78,13 +80,20 @@ class NavEnv:
         return self.store.view_latents(rows)
 
     def move(self, st: EpisodeState, target: str) -> None:
-        """Walk to `target` along the partial-graph shortest path; face the view it was seen in."""
-        hops = st.gmap.path(st.viewpoint, target)
-        prev = st.path[-1] if len(hops) == 1 else hops[-2]
-        cands, _ = self.candidates(st.episode.scan, prev)
-        st.view_index = next(c.view_index for c in cands if c.viewpoint == target)
-        st.path.extend(hops)
+        """Walk to `target` along the partial-graph shortest path, recording every hop; after each hop face the
+        view in which it was seen from the previous viewpoint (kept unchanged if that edge is one-way)."""
+        prev = st.viewpoint
+        for hop in st.gmap.path(st.viewpoint, target):
+            cands, _ = self.candidates(st.episode.scan, prev)
+            st.view_index = next((c.view_index for c in cands if c.viewpoint == hop), st.view_index)
+            st.path.append(hop)
+            st.views.append(st.view_index)
+            prev = hop
         st.viewpoint = target
+
+    def instruction_latents(self, episodes: list[Episode]) -> list[np.ndarray]:
+        """[L_i, d] float16 per episode."""
+        return [self.store.instruction_latents(ep.instr_id) for ep in episodes]
 
 
 def expert_action(st: EpisodeState, node_ids: list[str]) -> int:

@@ -19,13 +19,14 @@ class GraphMap:
     def __init__(self) -> None:
         self.nodes: list[str] = []  # known viewpoints, in order of discovery
         self.index: dict[str, int] = {}
-        self.visited_step: dict[str, int] = {}  # viewpoint -> last visit step (1-based)
+        self.visited_step: dict[str, int] = {}  # viewpoint -> last visit decision step (0-based)
         self.stop_prob: dict[str, float] = {}  # viewpoint -> stop probability at its last visit
         self._embed_sum: dict[str, Tensor] = {}
         self._embed_count: dict[str, int] = {}
         self._w = np.zeros((0, 0))  # [K, K] edge weights, inf = no edge
         self._dist: np.ndarray | None = None
         self._next: np.ndarray | None = None
+        self._hops: np.ndarray | None = None
 
     def _add_node(self, vp: str) -> int:
         if vp not in self.index:
@@ -71,12 +72,14 @@ class GraphMap:
         k = len(self.nodes)
         d = self._w.copy()
         nxt = np.where(np.isfinite(d), np.arange(k)[None, :], -1)
+        hops = np.where(np.isfinite(d), 1, 0) - np.eye(k, dtype=np.int64)
         for m in range(k):
             via = d[:, m : m + 1] + d[m : m + 1, :]
             better = via < d
             d = np.where(better, via, d)
             nxt = np.where(better, nxt[:, m : m + 1], nxt)
-        self._dist, self._next = d, nxt
+            hops = np.where(better, hops[:, m : m + 1] + hops[m : m + 1, :], hops)
+        self._dist, self._next, self._hops = d, nxt, hops
 
     @property
     def distances(self) -> np.ndarray:
@@ -102,12 +105,5 @@ class GraphMap:
         """[K] number of edges on the shortest path from `a` to every node."""
         if self._dist is None:
             self._floyd()
-        i = self.index[a]
-        out = np.zeros(len(self.nodes), dtype=np.int64)
-        for j in range(len(self.nodes)):
-            n, k = 0, i
-            while k != j and k >= 0:
-                k = int(self._next[k, j])
-                n += 1
-            out[j] = n
-        return out
+        assert self._hops is not None
+        return self._hops[self.index[a]]

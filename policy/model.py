@@ -202,8 +202,10 @@ class GASAPolicy(nn.Module):
             raise ValueError(
                 f"encode_panorama: view_latents {tuple(views.shape)}, want [B, C, {self.cfg.n_query}, {self.d_llm}]"
             )
-        tokens = self.view_norm(self.view_proj(views)).view(b * c, q, -1)  # [B*C, Q, H]
-        x = self.token_merge(tokens).view(b, c, -1)  # [B, C, H]
+        real = mask.reshape(-1).nonzero().squeeze(1)  # [n] flat indices of real candidates
+        tokens = self.view_norm(self.view_proj(views.reshape(b * c, q, d)[real]))  # [n, Q, H]: no padded views
+        merged = self.token_merge(tokens).squeeze(1)  # [n, H]
+        x = merged.new_zeros(b * c, merged.shape[-1]).index_copy(0, real, merged).view(b, c, -1)  # [B, C, H]
         x = self.img_norm(self.img_linear(x))
         if self.use_loc:
             assert self.loc_linear is not None and self.loc_norm is not None and self.pano_norm is not None

@@ -92,3 +92,40 @@ def write_feature_world(root: Path, vision_hidden: int = 96, n_patches: int = 25
         for vp in nodes:
             f[f"zig_{vp}"] = rng.standard_normal((36, n_patches, vision_hidden)).astype(np.float32)
     return root
+
+
+def grid_nodes(n: int = 3, step_m: float = 2.0) -> tuple[dict[str, tuple[float, float, float]], list[tuple[str, str]]]:
+    """An n x n grid of viewpoints 'g{r}{c}' `step_m` apart with 4-neighbour edges."""
+    nodes = {f"g{r}{c}": (c * step_m, r * step_m, 1.5) for r in range(n) for c in range(n)}
+    edges = [(f"g{r}{c}", f"g{r}{c + 1}") for r in range(n) for c in range(n - 1)]
+    edges += [(f"g{r}{c}", f"g{r + 1}{c}") for r in range(n - 1) for c in range(n)]
+    return nodes, edges
+
+
+GRID_PATHS = {
+    "train": [["g00", "g01", "g02"], ["g00", "g10", "g20", "g21"], ["g22", "g12", "g11"], ["g20", "g21", "g22", "g12"],
+              ["g02", "g01"], ["g11", "g10", "g00"], ["g21", "g11", "g01", "g02"], ["g12", "g02"]],
+    "val_seen": [["g00", "g01", "g11"], ["g22", "g21"]],
+    "val_unseen": [["g20", "g10", "g11", "g12"], ["g01", "g00"]],
+}
+
+
+def write_grid_dir(root: Path, n: int = 3) -> Path:
+    """Scan 'grid' (n x n, 2 m apart) with R2R_train/val_seen/val_unseen of short shortest paths."""
+    nodes, edges = grid_nodes(n)
+    write_scan(root, "grid", nodes, edges)
+    ann = root / "annotations"
+    ann.mkdir(parents=True, exist_ok=True)
+    for split, paths in GRID_PATHS.items():
+        records = [
+            {"distance": 2.0 * (len(p) - 1), "scan": "grid", "path_id": f"{split}{k}", "path": p, "heading": 0.5 * k,
+             "instructions": [f"walk {' '.join(p[1:])}", f"go to {p[-1]} now"]}
+            for k, p in enumerate(paths)
+        ]  # fmt: skip
+        (ann / f"R2R_{split}.json").write_text(json.dumps(records))
+    return root
+
+
+@pytest.fixture
+def grid_dir(tmp_path: Path) -> Path:
+    return write_grid_dir(tmp_path / "data")

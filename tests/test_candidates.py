@@ -3,7 +3,13 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.candidates import relative_heading, scan_candidates, snap_to_view, view_heading_elevation, viewpoint_candidates
+from pipeline.candidates import (
+    relative_heading,
+    scan_candidates,
+    snap_to_view,
+    view_heading_elevation,
+    viewpoint_candidates,
+)
 from pipeline.datadir import DataDir
 from tests.conftest import real_data, write_scan
 

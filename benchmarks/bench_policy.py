@@ -1,0 +1,113 @@
+"""End-to-end speed of policy training and evaluation over a latent store (environment + store + model).
+
+Measures, on a data dir and a store (by default the real R2R graphs of ../shared/data/R2R with a synthetic
+store of random latents at XL width 2048, written once into --work):
+- training: BC + DAgger iterations (one teacher and one sampled rollout of --batch episodes each, one
+  backward, clip, fused AdamW): rollout episodes/s, decisions/s, ms/iteration;
+- evaluation: greedy batched rollouts of --eval-episodes val_unseen episodes: episodes/s;
+- with --model: the policy alone at the official shapes (B=8, 4 candidates, 60 tokens, 20 nodes, XL width),
+  ms per training step against the official 501 ms, and achieved GFLOP/s against fp32/bf16 GEMM peaks
+  (reuses benchmarks/bench_model.py).
+
+Run: .venv/bin/python benchmarks/bench_policy.py [--width 2048] [--batch 16] [--iterations 5] [--model] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+REPO = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    from pipeline.datadir import DataDir
+    from pipeline.store import LatentStore
+    from pipeline.synthetic_store import write_random_store
+    from policy.env import NavEnv
+    from policy.evaluate_policy import predict
+    from policy.model import GASAPolicy, PolicyConfig
+    from policy.train import batch_at, iteration_loss, optimizer_step
+    from policy.train_config import TrainConfig
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data-dir", type=Path, default=REPO.parent / "shared" / "data" / "R2R")
+    p.add_argument("--store", type=Path, default=None, help="an existing store (else a synthetic one in --work)")
+    p.add_argument("--work", type=Path, default=REPO / "benchmarks" / "_work")
+    p.add_argument("--width", type=int, default=2048, help="latent width of the synthetic store")
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--iterations", type=int, default=5)
+    p.add_argument("--eval-episodes", type=int, default=64)
+    p.add_argument("--fp32", action="store_true", help="no bf16 autocast")
+    p.add_argument("--hidden", type=int, default=768, help="policy width (768 = official)")
+    p.add_argument("--model", action="store_true", help="also run bench_model at the official shapes")
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args()
+
+    splits = ["train", "val_unseen"]
+    store = args.store or args.work / f"synthetic_{args.data_dir.name}_{args.width}"
+    if args.store is None and not store.exists():
+        t0 = time.perf_counter()
+        write_random_store(store, args.data_dir, splits, d_model=args.width)
+        print(f"wrote synthetic store {store} in {time.perf_counter() - t0:.0f} s")
+    data, latents = DataDir(args.data_dir), LatentStore(store)
+    env = NavEnv(data, latents)
+    heads = 12 if args.hidden % 12 == 0 else 2
+    pc = PolicyConfig() if args.hidden == 768 else PolicyConfig(hidden=args.hidden, heads=heads, ffn=4 * args.hidden)
+    cfg = TrainConfig(batch_size=args.batch, bf16=not args.fp32, policy=pc)
+    torch.manual_seed(0)
+    model = GASAPolicy(pc, latents.d_model).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+    train_eps = data.episodes("train")
+    results: dict[str, object] = {"store": str(store), "width": latents.d_model, "batch": args.batch,
+                                  "bf16": cfg.bf16, "threads": torch.get_num_threads()}  # fmt: skip
+    times, episodes = [], 0
+    for k in range(args.iterations + 1):
+        bs = [[train_eps[i] for i in batch_at(len(train_eps), args.batch, 2 * k + r, 0, 0)] for r in (0, 1)]
+        t0 = time.perf_counter()
+        loss, n = iteration_loss(model, env, (bs[0], bs[1]), cfg)
+        optimizer_step(model, opt, loss, cfg.grad_clip)
+        if k:  # the first iteration warms the store cache and the GEMM primitive caches
+            times.append(time.perf_counter() - t0)
+            episodes += n
+    train_s = sum(times)
+    results["train_episodes_per_s"] = episodes / train_s
+    results["train_ms_per_iteration"] = 1e3 * train_s / len(times)
+    eval_eps = data.episodes("val_unseen")[: args.eval_episodes]
+    t0 = time.perf_counter()
+    predict(model, env, eval_eps, batch_size=args.batch, bf16=cfg.bf16)
+    results["eval_episodes_per_s"] = len(eval_eps) / (time.perf_counter() - t0)
+    print(
+        f"train: {results['train_episodes_per_s']:.1f} episodes/s ({results['train_ms_per_iteration']:.0f} ms per "
+        f"iteration of 2 x {args.batch} episodes); eval: {results['eval_episodes_per_s']:.1f} episodes/s "
+        f"(width {latents.d_model}, {'bf16' if cfg.bf16 else 'fp32'}, {torch.get_num_threads()} threads)"
+    )
+    if args.model:
+        import bench_model
+
+        peaks = {"fp32": bench_model.gemm_gflops(torch.float32), "bf16": bench_model.gemm_gflops(torch.bfloat16)}
+        results["gemm_peaks_gflops"] = peaks
+        for dtype in ("fp32", "bf16"):
+            r = bench_model.bench_config("math", dtype, repeats=5, steps=6)
+            flops = bench_model.policy_flops(PolicyConfig(), bench_model.D_LLM, bench_model.B, bench_model.C, bench_model.L, bench_model.N)
+            fwd = (flops.instruction + flops.per_step) / r["forward_ms"] / 1e6
+            r["forward_gflops_per_s"] = fwd
+            r["speedup_step_vs_official"] = bench_model.OFFICIAL_MS[dtype] / r["step_ms"]
+            results[f"model_{dtype}"] = r
+            print(
+                f"model {dtype}: train step {r['step_ms']:.0f} ms (official {bench_model.OFFICIAL_MS[dtype]:.0f} ms, "
+                f"x{r['speedup_step_vs_official']:.2f}); forward {fwd:.0f} GFLOP/s = {fwd / peaks[dtype]:.0%} of "
+                f"{dtype} GEMM peak ({peaks[dtype]:.0f})"
+            )
+    if args.json is not None:
+        args.json.write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()

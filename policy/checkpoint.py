@@ -1,0 +1,135 @@
+"""Policy checkpoints: safetensors weights that carry their own configs and the identity of their latent store.
+
+Files of a run directory:
+    last.safetensors   weights (fp32) + metadata: train/policy config, store identity, d_model, iteration
+    last.opt.pt        optimizer state, RNG states, loop state (for a bit-identical `resume`)
+    best.safetensors   weights with the best `best_metric` on `best_split`
+    config.json        the same configs and store identity, readable without torch
+Every write is atomic (temp file + os.replace), so a crash leaves the previous checkpoint intact.
+
+A checkpoint is refused (InputError naming the file and field) against a store with another identity hash
+(backbone, prompts, dtype, image source, schema) or another latent width.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+
+from pipeline.errors import InputError
+from pipeline.jsonio import atomic_write_bytes
+from pipeline.store import LatentStore
+from policy.model import GASAPolicy
+from policy.train_config import TrainConfig
+
+FORMAT = "navgpt2-policy/1"
+LAST, BEST, OPT, CONFIG = "last.safetensors", "best.safetensors", "last.opt.pt", "config.json"
+
+
+@dataclass(frozen=True)
+class CheckpointMeta:
+    train: TrainConfig
+    store_identity: str
+    d_model: int
+    iteration: int
+
+
+def _metadata(cfg: TrainConfig, store: LatentStore, iteration: int) -> dict[str, str]:
+    return {
+        "format": FORMAT,
+        "train_config": json.dumps(cfg.to_dict()),
+        "store_identity": store.identity,
+        "d_model": str(store.d_model),
+        "iteration": str(iteration),
+    }
+
+
+def save_weights(path: Path, model: GASAPolicy, cfg: TrainConfig, store: LatentStore, iteration: int) -> None:
+    tensors = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    atomic_write_bytes(path, st_save(tensors, metadata=_metadata(cfg, store, iteration)))
+
+
+def save_checkpoint(run_dir: Path, model: GASAPolicy, opt: torch.optim.Optimizer, cfg: TrainConfig,
+                    store: LatentStore, iteration: int, loop_state: dict[str, Any]) -> None:  # fmt: skip
+    """last.safetensors + last.opt.pt (optimizer, RNG, `loop_state`); weights first, so the pair is never
+    newer in its optimizer half than in its weights (resume checks both iterations)."""
+    save_weights(run_dir / LAST, model, cfg, store, iteration)
+    buf = io.BytesIO()
+    torch.save(
+        {"iteration": iteration, "optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state(), "loop": loop_state},
+        buf,
+    )
+    atomic_write_bytes(run_dir / OPT, buf.getvalue())
+
+
+def write_config(run_dir: Path, cfg: TrainConfig, store: LatentStore) -> None:
+    from pipeline.jsonio import atomic_write_json
+
+    atomic_write_json(
+        run_dir / CONFIG,
+        {"format": FORMAT, "train": cfg.to_dict(), "store": str(store.path), "store_identity": store.identity,
+         "d_model": store.d_model},
+    )  # fmt: skip
+
+
+def read_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], CheckpointMeta]:
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(path, "checkpoint not found") from None
+    try:
+        tensors = st_load(raw)
+        header_len = int.from_bytes(raw[:8], "little")
+        meta = json.loads(raw[8 : 8 + header_len]).get("__metadata__") or {}
+    except (SafetensorError, ValueError) as e:
+        raise InputError(path, f"not a safetensors checkpoint ({e})") from None
+    if meta.get("format") != FORMAT:
+        raise InputError(path, f"expected a {FORMAT} checkpoint, got {meta.get('format')!r}", field="format")
+    try:
+        cfg = TrainConfig.from_dict(json.loads(meta["train_config"]), str(path))
+        info = CheckpointMeta(cfg, meta["store_identity"], int(meta["d_model"]), int(meta["iteration"]))
+    except (KeyError, ValueError) as e:
+        raise InputError(path, f"checkpoint metadata is incomplete ({e})", field="__metadata__") from None
+    return tensors, info
+
+
+def check_store(path: str | Path, meta: CheckpointMeta, store: LatentStore) -> None:
+    """Refuse a store the policy was not trained on."""
+    if meta.d_model != store.d_model:
+        raise InputError(path, f"trained on {meta.d_model}-wide latents, store {store.path} holds {store.d_model}-wide ones", field="d_model")
+    if meta.store_identity != store.identity:
+        raise InputError(
+            path,
+            f"trained on a store with identity {meta.store_identity}, store {store.path} has {store.identity} "
+            "(another backbone, prompts, dtype or image source)",
+            field="store_identity",
+        )
+
+
+def load_policy(path: str | Path, store: LatentStore) -> tuple[GASAPolicy, CheckpointMeta]:
+    """The policy of a checkpoint, checked against `store`, in eval mode."""
+    tensors, meta = read_weights(path)
+    check_store(path, meta, store)
+    model = GASAPolicy(meta.train.policy, meta.d_model)
+    model.load_state_dict(tensors)
+    return model.eval(), meta
+
+
+def load_training_state(run_dir: Path) -> dict[str, Any]:
+    path = run_dir / OPT
+    try:
+        return torch.load(path, weights_only=True)
+    except FileNotFoundError:
+        raise InputError(path, "no optimizer state to resume from; start without resume") from None
+
+
+__all__ = ["CheckpointMeta", "check_store", "load_policy", "read_weights", "save_checkpoint"]

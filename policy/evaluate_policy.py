@@ -1,0 +1,72 @@
+"""Greedy evaluation of a policy over a split: R2R leaderboard trajectories, scored by `policy.evaluate`.
+
+The metrics come from `score_trajectories`, the same code as `navgpt2 evaluate --predictions`, so a
+checkpoint's numbers and those of its written predictions file always agree.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from pipeline.annotations import Episode
+from pipeline.datadir import DataDir
+from pipeline.jsonio import atomic_write_json
+from pipeline.store import LatentStore
+from policy.checkpoint import load_policy
+from policy.env import NavEnv
+from policy.evaluate import Report, score_trajectories
+from policy.model import GASAPolicy
+from policy.predictions import flatten_trajectory
+from policy.rollout import MAX_STEPS, rollout
+
+
+@torch.no_grad()
+def predict(
+    model: GASAPolicy, env: NavEnv, episodes: list[Episode], *, batch_size: int = 16, bf16: bool = True,
+    max_steps: int = MAX_STEPS,
+) -> list[dict]:  # fmt: skip
+    """Leaderboard-format trajectories of greedy rollouts, `batch_size` episodes stepping together."""
+    was_training = model.training
+    model.eval()
+    out: list[dict] = []
+    for k in range(0, len(episodes), batch_size):
+        res = rollout(model, env, episodes[k : k + batch_size], "argmax", max_steps=max_steps, bf16=bf16)
+        out.extend(res.trajectories())
+    model.train(was_training)
+    return out
+
+
+def score_predictions(split: str, predictions: list[dict], episodes: list[Episode], data: DataDir) -> Report:
+    trajectories = {p["instr_id"]: flatten_trajectory(p["trajectory"], Path("<rollout>"), p["instr_id"]) for p in predictions}
+    return score_trajectories(split, trajectories, episodes, data)
+
+
+def evaluate_checkpoint(
+    checkpoint: str | Path,
+    store: str | Path,
+    data_dir: str | Path,
+    split: str,
+    blind: bool | None = None,
+    out_dir: str | Path | None = None,
+    batch_size: int = 16,
+    limit: int = 0,
+) -> Report:
+    """Greedy rollouts of a checkpoint over `split`; writes `{split}_predictions.json` and `{split}_metrics.json`
+    into `out_dir` when given. `blind` None = as trained. `limit` > 0 keeps the first `limit` episodes."""
+    latents = LatentStore(store)
+    latents.require_split(split)
+    model, meta = load_policy(checkpoint, latents)
+    data = DataDir(data_dir)
+    episodes = data.episodes(split)
+    if limit:
+        episodes = episodes[:limit]
+    env = NavEnv(data, latents, blind=meta.train.blind if blind is None else blind)
+    preds = predict(model, env, episodes, batch_size=batch_size, bf16=meta.train.bf16, max_steps=meta.train.max_steps)
+    report = score_predictions(split, preds, episodes, data)
+    if out_dir is not None:
+        out = Path(out_dir)
+        atomic_write_json(out / f"{split}_predictions.json", preds, indent=None)
+        atomic_write_json(out / f"{split}_metrics.json", report.to_json())
+    return report

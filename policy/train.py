@@ -1,0 +1,269 @@
+"""BC + DAgger training of the graph policy on cached latents, top to bottom: collect -> loss -> step.
+
+Each iteration (DUET / NavGPT-2 `train` with feedback "sample" and ml_weight 0.2):
+1. collect: a teacher-forcing rollout along the expert ("teacher") on one batch and an on-policy rollout with
+   sampled actions ("sample", DAgger) on the next; both label every decision with `policy.env.expert_action`;
+2. loss = bc_weight * L_BC + L_DAgger, each the cross-entropy summed over steps divided by the batch size;
+   `official_loss` keeps only L_DAgger, as the official code (it assigns the loss instead of adding; its
+   teacher rollout still runs, here without gradients, so the RNG stream is the same); mode "bc" uses L_BC only;
+3. step: one backward, grad-norm clip, AdamW.
+With an augmentation file each iteration then repeats 1-3 on augmentation batches (1:1 mixing, as DUET's
+alternating train/aug environments). Every `eval_every` iterations: greedy evaluation of `eval_splits`,
+last/best checkpoints, one line of metrics.jsonl and learning_curve.png.
+
+Episode order is a pure function of (seed, batch number), and the checkpoint carries the optimizer and torch
+RNG states, so `resume=True` reproduces an uninterrupted run bit for bit.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.annotations import Episode
+from pipeline.datadir import DataDir
+from pipeline.errors import InputError
+from pipeline.jsonio import atomic_write_bytes
+from pipeline.store import LatentStore
+from policy.checkpoint import (
+    BEST,
+    LAST,
+    check_store,
+    load_training_state,
+    read_weights,
+    save_checkpoint,
+    save_weights,
+    write_config,
+)
+from policy.env import NavEnv
+from policy.evaluate_policy import predict, score_predictions
+from policy.metrics import METRIC_KEYS
+from policy.model import GASAPolicy
+from policy.rollout import rollout
+from policy.train_config import TrainConfig
+
+log = logging.getLogger(__name__)
+METRICS_FILE, CURVE_FILE = "metrics.jsonl", "learning_curve.png"
+
+
+def batch_at(n: int, batch_size: int, k: int, seed: int, stream: int) -> list[int]:
+    """Episode indices of batch k: consecutive slices of a concatenation of per-epoch permutations of range(n)."""
+    out: list[int] = []
+    pos = k * batch_size
+    while len(out) < batch_size:
+        epoch, off = divmod(pos, n)
+        perm = np.random.default_rng([seed, stream, epoch]).permutation(n)
+        take = perm[off : off + batch_size - len(out)]
+        out.extend(int(i) for i in take)
+        pos += len(take)
+    return out
+
+
+def iteration_loss(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episode], list[Episode]], cfg: TrainConfig) -> tuple[torch.Tensor, int]:
+    """The loss of one iteration and the number of rollout episodes it ran; `batches` = (BC batch, DAgger batch)."""
+    bc_eps, dagger_eps = batches
+    kw = {"max_steps": cfg.max_steps, "bf16": cfg.bf16}
+    if cfg.mode == "bc":
+        return rollout(model, env, bc_eps, "teacher", **kw).loss / len(bc_eps), len(bc_eps)
+    if cfg.official_loss:
+        with torch.no_grad():
+            rollout(model, env, bc_eps, "teacher", **kw)
+        bc = torch.zeros(())
+    else:
+        bc = rollout(model, env, bc_eps, "teacher", **kw).loss / len(bc_eps)
+    dagger = rollout(model, env, dagger_eps, "sample", **kw).loss / len(dagger_eps)
+    return cfg.bc_weight * bc + dagger, len(bc_eps) + len(dagger_eps)
+
+
+def optimizer_step(model: GASAPolicy, opt: torch.optim.Optimizer, loss: torch.Tensor, clip: float) -> None:
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), clip, foreach=True)
+    opt.step()
+
+
+@dataclass
+class TrainSummary:
+    run_dir: Path
+    iterations: int
+    seconds: float  # training wall time of this call, evaluations excluded
+    train_episodes_per_s: float  # rollout episodes (BC + DAgger) per second of training
+    ms_per_iteration: float
+    final_loss: float
+    best_iteration: int
+    best_metrics: dict[str, dict[str, float]]  # split -> metrics at the best checkpoint
+    final_metrics: dict[str, dict[str, float]] = field(default_factory=dict)
+
+    def table(self) -> str:
+        lines = [
+            f"trained {self.iterations} iterations in {self.seconds:.1f} s ({self.train_episodes_per_s:.1f} "
+            f"episodes/s, {self.ms_per_iteration:.0f} ms/iteration); final loss {self.final_loss:.3f}",
+            f"best checkpoint: iteration {self.best_iteration} -> {self.run_dir / BEST}",
+            f"{'split':<12}" + "".join(f"{k:>8}" for k in METRIC_KEYS),
+        ]
+        for split, m in self.best_metrics.items():
+            lines.append(f"{split:<12}" + "".join(f"{m[k]:>8.2f}" for k in METRIC_KEYS))
+        return "\n".join(lines)
+
+
+def _threads(cfg: TrainConfig) -> None:
+    n = cfg.threads or len(os.sched_getaffinity(0))
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+
+
+def _train_episodes(cfg: TrainConfig, data: DataDir) -> list[Episode]:
+    eps = data.episodes(cfg.train_split)
+    if cfg.train_fraction < 1.0:
+        keep = max(1, round(cfg.train_fraction * len(eps)))
+        eps = [eps[i] for i in sorted(np.random.default_rng([cfg.seed, 99]).permutation(len(eps))[:keep])]
+    return eps
+
+
+def _check_instructions(store: LatentStore, episodes: list[Episode], source: str | Path) -> None:
+    missing = [ep.instr_id for ep in episodes if ep.instr_id not in store.instr_row]
+    if missing:
+        raise InputError(store.path, f"no instruction latents for {len(missing)} episodes of {source} (first: {missing[0]}); extract them first")
+
+
+def _evaluate(model: GASAPolicy, env: NavEnv, data: DataDir, cfg: TrainConfig) -> dict[str, dict[str, float]]:
+    out = {}
+    for split in cfg.eval_splits:
+        eps = data.episodes(split)[: cfg.eval_limit or None]
+        preds = predict(model, env, eps, batch_size=cfg.eval_batch_size, bf16=cfg.bf16, max_steps=cfg.max_steps)
+        out[split] = score_predictions(split, preds, eps, data).metrics
+    return out
+
+
+def _write_curve(run_dir: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in (run_dir / METRICS_FILE).read_text().splitlines() if line.strip()]
+    if not rows:
+        return
+    its = [r["iteration"] for r in rows]
+    fig, (ax_loss, ax_val) = plt.subplots(1, 2, figsize=(10, 4))
+    ax_loss.plot(its, [r["loss"] for r in rows], marker="o")
+    ax_loss.set(xlabel="iteration", ylabel="training loss", title="loss")
+    for split in rows[0]["splits"]:
+        for key, style in (("SR", "-"), ("SPL", "--")):
+            ax_val.plot(its, [r["splits"][split][key] for r in rows], style, marker="o", label=f"{split} {key}")
+    ax_val.set(xlabel="iteration", ylabel="%", title="validation")
+    ax_val.legend()
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    atomic_write_bytes(run_dir / CURVE_FILE, buf.getvalue())
+
+
+def _progress(enabled: bool, total: int, done: int):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    p = Progress(
+        TextColumn("train"), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]:.3f}"),
+        TextColumn("{task.fields[eps]:.1f} ep/s"), TimeRemainingColumn(), disable=not enabled,
+    )  # fmt: skip
+    task = p.add_task("train", total=total, completed=done, loss=float("nan"), eps=0.0)
+    return p, task
+
+
+def _resume(run_dir: Path, cfg: TrainConfig, latents: LatentStore, model: GASAPolicy, opt: torch.optim.Optimizer) -> dict:
+    tensors, meta = read_weights(run_dir / LAST)
+    check_store(run_dir / LAST, meta, latents)
+    if meta.train.replace(iterations=cfg.iterations) != cfg:
+        diff = sorted(k for k, v in cfg.to_dict().items() if meta.train.to_dict()[k] != v and k != "iterations")
+        raise InputError(run_dir / LAST, f"was trained with other settings ({', '.join(diff)}); resume with the same config (only iterations may grow)", field="train_config")
+    state = load_training_state(run_dir)
+    if state["iteration"] != meta.iteration:
+        raise InputError(run_dir, f"last.safetensors (iteration {meta.iteration}) and its optimizer state (iteration {state['iteration']}) disagree")
+    model.load_state_dict(tensors)
+    opt.load_state_dict(state["optimizer"])
+    torch.set_rng_state(state["torch_rng"])
+    metrics = run_dir / METRICS_FILE
+    if metrics.exists():
+        keep = [ln for ln in metrics.read_text().splitlines() if ln.strip() and json.loads(ln)["iteration"] <= meta.iteration]
+        atomic_write_bytes(metrics, "".join(ln + "\n" for ln in keep).encode())
+    return {**state["loop"], "iteration": meta.iteration}
+
+
+def train_policy(cfg: TrainConfig, store: Path, data_dir: Path, out: Path, resume: bool = False, progress: bool = True) -> TrainSummary:
+    """Train into run directory `out` (see the module docstring); `resume` continues from out/last.*."""
+    _threads(cfg)
+    data, latents, out = DataDir(data_dir), LatentStore(store), Path(out)
+    for split in (cfg.train_split, *cfg.eval_splits):
+        latents.require_split(split)
+    train_eps = _train_episodes(cfg, data)
+    aug_eps = data.episodes_from_file(cfg.aug_path) if cfg.aug_path else []
+    if cfg.aug_path:
+        _check_instructions(latents, aug_eps, cfg.aug_path)
+    env = NavEnv(data, latents, blind=cfg.blind)
+    torch.manual_seed(cfg.seed)
+    model = GASAPolicy(cfg.policy, latents.d_model).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
+    if resume and (out / LAST).exists():
+        loop = _resume(out, cfg, latents, model, opt)
+    else:
+        if (out / LAST).exists():
+            raise InputError(out, "already holds a training run; pass resume=True to continue it or choose a new directory")
+        out.mkdir(parents=True, exist_ok=True)
+        (out / METRICS_FILE).write_text("")
+        loop = {"iteration": 0, "best": -math.inf, "best_iteration": 0, "best_metrics": {}, "loss_sum": 0.0, "loss_n": 0}
+    write_config(out, cfg, latents)
+    start, episodes, train_s = loop["iteration"], 0, 0.0
+    last_loss, final_metrics = float("nan"), {}
+    bar, task = _progress(progress, cfg.iterations, start)
+    rollouts = 1 if cfg.mode == "bc" else 2
+    with bar:
+        for it in range(start + 1, cfg.iterations + 1):
+            t0 = time.perf_counter()
+            for stream, pool in ((0, train_eps), (1, aug_eps)):
+                if not pool:
+                    continue
+                ks = [(it - 1) * rollouts + r for r in range(rollouts)]
+                bs = [[pool[i] for i in batch_at(len(pool), cfg.batch_size, k, cfg.seed, stream)] for k in ks]
+                loss, n = iteration_loss(model, env, (bs[0], bs[-1]), cfg)
+                optimizer_step(model, opt, loss, cfg.grad_clip)
+                episodes += n
+                last_loss = float(loss.detach())
+                loop["loss_sum"] += last_loss
+                loop["loss_n"] += 1
+            train_s += time.perf_counter() - t0
+            bar.update(task, completed=it, loss=last_loss, eps=episodes / max(train_s, 1e-9))
+            if it % cfg.eval_every == 0 or it == cfg.iterations:
+                final_metrics = _evaluate(model, env, data, cfg)
+                score = final_metrics[cfg.best_split][cfg.best_metric]
+                mean_loss = loop["loss_sum"] / max(loop["loss_n"], 1)
+                loop.update(loss_sum=0.0, loss_n=0)
+                if score > loop["best"]:
+                    loop.update(best=score, best_iteration=it, best_metrics=final_metrics)
+                    save_weights(out / BEST, model, cfg, latents, it)
+                save_checkpoint(out, model, opt, cfg, latents, it, {k: v for k, v in loop.items() if k != "iteration"})
+                line = json.dumps({"iteration": it, "loss": mean_loss, "splits": final_metrics}) + "\n"
+                atomic_write_bytes(out / METRICS_FILE, (out / METRICS_FILE).read_bytes() + line.encode())
+                _write_curve(out)
+                log.info("iteration %d: loss %.3f, %s %s %.2f", it, mean_loss, cfg.best_split, cfg.best_metric, score)
+    done = cfg.iterations - start
+    return TrainSummary(
+        run_dir=out,
+        iterations=cfg.iterations,
+        seconds=train_s,
+        train_episodes_per_s=episodes / train_s if train_s else 0.0,
+        ms_per_iteration=1e3 * train_s / done if done else 0.0,
+        final_loss=last_loss,
+        best_iteration=loop["best_iteration"],
+        best_metrics=loop["best_metrics"],
+        final_metrics=final_metrics,
+    )

@@ -1,0 +1,122 @@
+"""`TrainConfig`: every knob of BC + DAgger training, frozen, validated, saved as JSON into every run.
+
+Defaults are the official NavGPT-2 / DUET R2R values (`manifests/train_official.json`); the demo preset
+(`manifests/train_demo.json`) trades them for a run of a few minutes on 2 CPU cores.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import InputError
+from pipeline.jsonio import read_json
+from policy.model import PolicyConfig
+
+MODES = ("bc+dagger", "bc")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    iterations: int = 200_000  # optimizer iterations (official: 200k)
+    batch_size: int = 2  # episodes per rollout (official: 2)
+    lr: float = 1e-5  # AdamW learning rate (official: 1e-5)
+    weight_decay: float = 0.01  # AdamW weight decay (official: 0.01)
+    grad_clip: float = 40.0  # max global grad norm (official: 40)
+    bc_weight: float = 0.2  # lambda in lambda * L_BC + L_DAgger (official ml_weight 0.2)
+    mode: str = "bc+dagger"  # "bc+dagger" | "bc" (teacher forcing only, for the ablation)
+    official_loss: bool = False  # True: the loss is only L_DAgger, as the official code (assigns, not adds)
+    max_steps: int = 15  # decisions per episode (max_action_len)
+    eval_every: int = 2_500  # iterations between evaluations + checkpoints (official: 2500)
+    eval_splits: tuple[str, ...] = ("val_seen", "val_unseen")  # splits evaluated greedily at each eval
+    eval_limit: int = 0  # episodes per eval split (0 = all)
+    eval_batch_size: int = 16  # episodes per greedy evaluation rollout
+    best_split: str = "val_unseen"  # split whose `best_metric` picks best.safetensors
+    best_metric: str = "SPL"  # metric (higher is better) that picks best.safetensors
+    train_split: str = "train"  # annotation split trained on
+    train_fraction: float = 1.0  # fraction of train episodes kept (paper's data-efficiency table), by seed
+    aug_path: str | None = None  # augmentation file (PREVALENT format), mixed 1:1 with train batches
+    blind: bool = False  # zero every view latent, train and eval (the "blind" baseline)
+    seed: int = 0  # seeds weights, episode order, dropout and sampling
+    bf16: bool = True  # bf16 autocast for matmuls (fp32 master weights); AMX makes it ~7x faster on CPU
+    threads: int = 0  # torch threads (0 = every core this process may run on)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)  # the graph policy's architecture
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "batch_size", "max_steps", "eval_every", "eval_batch_size"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise InputError("train config", f"expected a positive int, got {v!r}", field=name)
+        for name in ("eval_limit", "threads", "seed"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise InputError("train config", f"expected an int >= 0, got {v!r}", field=name)
+        for name in ("lr", "weight_decay", "grad_clip", "bc_weight"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0 or (name in ("lr", "grad_clip") and v == 0):
+                raise InputError("train config", f"expected a {'positive' if name in ('lr', 'grad_clip') else 'non-negative'} number, got {v!r}", field=name)
+        if self.mode not in MODES:
+            raise InputError("train config", f"expected one of {', '.join(MODES)}, got {self.mode!r}", field="mode")
+        if not 0.0 < self.train_fraction <= 1.0:
+            raise InputError("train config", f"expected a fraction in (0, 1], got {self.train_fraction!r}", field="train_fraction")
+        if self.best_split not in self.eval_splits:
+            raise InputError("train config", f"{self.best_split!r} is not one of eval_splits {list(self.eval_splits)}", field="best_split")
+        if self.official_loss and self.mode != "bc+dagger":
+            raise InputError("train config", "official_loss=True keeps only the DAgger term; it needs mode 'bc+dagger'", field="official_loss")
+        if not isinstance(self.policy, PolicyConfig):
+            raise InputError("train config", f"expected a PolicyConfig, got {type(self.policy).__name__}", field="policy")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["eval_splits"] = list(self.eval_splits)
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "train config") -> TrainConfig:
+        """Inverse of `to_dict`; an unknown key raises (no silently dropped typos)."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise InputError(source, f"unknown field(s) {unknown}; known: {sorted(known)}")
+        data = dict(data)
+        if "eval_splits" in data:
+            data["eval_splits"] = tuple(data["eval_splits"])
+        if isinstance(data.get("policy"), dict):
+            try:
+                data["policy"] = PolicyConfig.from_dict(data["policy"])
+            except (ValueError, TypeError) as e:
+                raise InputError(source, str(e), field="policy") from None
+        try:
+            return cls(**data)
+        except TypeError as e:
+            raise InputError(source, str(e)) from None
+
+    @classmethod
+    def from_json(cls, path: str | Path, **overrides: Any) -> TrainConfig:
+        """A JSON preset (e.g. manifests/train_demo.json) with keyword overrides on top (None = keep)."""
+        data = read_json(path)
+        if not isinstance(data, dict):
+            raise InputError(path, "expected a JSON object of TrainConfig fields")
+        return cls.from_dict(data, str(path)).replace(**overrides)
+
+    def replace(self, **overrides: Any) -> TrainConfig:
+        """A copy with the given fields changed; None values are ignored; `policy` may be a dict of fields."""
+        changes = {k: v for k, v in overrides.items() if v is not None}
+        known = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(changes) - known)
+        if unknown:
+            raise InputError("train config", f"unknown field(s) {unknown}; known: {sorted(known)}")
+        if isinstance(changes.get("policy"), dict):
+            try:
+                changes["policy"] = dataclasses.replace(self.policy, **changes["policy"])
+            except (ValueError, TypeError) as e:
+                raise InputError("train config", str(e), field="policy") from None
+        if "eval_splits" in changes:
+            changes["eval_splits"] = tuple(changes["eval_splits"])
+        return dataclasses.replace(self, **changes)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)

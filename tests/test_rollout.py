@@ -1,0 +1,127 @@
+"""Batched rollouts over a synthetic store: expert success, masking, multi-hop moves, the final stop move, labels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.datadir import DataDir
+from pipeline.store import LatentStore
+from pipeline.synthetic_store import write_random_store
+from policy.env import NavEnv, expert_action
+from policy.evaluate_policy import score_predictions
+from policy.model import GASAPolicy, PolicyConfig
+from policy.rollout import _end, _panorama, rollout
+
+TINY = PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2)
+SPLITS = ["train", "val_seen", "val_unseen"]
+
+
+@pytest.fixture
+def world(grid_dir, tmp_path):
+    store = LatentStore(write_random_store(tmp_path / "store", grid_dir, SPLITS, d_model=16, seed=0))
+    data = DataDir(grid_dir)
+    torch.manual_seed(0)
+    return data, store, GASAPolicy(TINY, store.d_model).eval()
+
+
+def test_teacher_rollout_reaches_every_goal(world):
+    data, store, model = world
+    eps = data.episodes("train")
+    res = rollout(model, NavEnv(data, store), eps, "teacher")
+    report = score_predictions("train", res.trajectories(), eps, data)
+    assert report.metrics["SR"] == 100.0
+    assert report.metrics["SPL"] == pytest.approx(100.0)  # the expert walks the shortest path
+    assert res.loss.item() > 0
+
+
+def test_visited_nodes_are_never_choosable(world, monkeypatch):
+    data, store, model = world
+    seen = []
+    score = model.score_nodes
+
+    def spy(graph, memory, local=None):
+        logits = score(graph, memory, local)
+        seen.append((graph, logits))
+        return logits
+
+    monkeypatch.setattr(model, "score_nodes", spy)
+    with torch.no_grad():
+        rollout(model, NavEnv(data, store), data.episodes("val_unseen"), "argmax")
+    assert seen
+    for graph, logits in seen:
+        visited = graph.node_mask & ~graph.action_mask
+        visited[:, 0] = False
+        assert visited.any()  # the current node at least
+        assert torch.isneginf(logits[visited]).all()
+        choice = logits.argmax(-1)
+        assert not visited.gather(1, choice[:, None]).any()
+
+
+def test_multi_hop_move_records_every_hop(world):
+    data, store, _ = world
+    env = NavEnv(data, store)
+    ep = data.episodes("val_seen")[0]  # starts at g00
+    (st,) = env.reset([ep])
+    for vp in ("g00", "g01"):
+        cs, _ = env.candidates("grid", st.viewpoint)
+        st.gmap.observe(st.viewpoint, 0, [c.viewpoint for c in cs], [c.distance_m for c in cs])
+        if vp == "g00":
+            env.move(st, "g01")
+    env.move(st, "g10")  # a ghost seen from g00: two hops back through it
+    assert st.path == ["g00", "g01", "g00", "g10"]
+    assert len(st.views) == len(st.path)
+    g = data.graph("grid")
+    assert all(g.is_adjacent(a, b) for a, b in zip(st.path, st.path[1:], strict=False))
+    g10 = next(c for c in env.candidates("grid", "g00")[0] if c.viewpoint == "g10")
+    assert st.view_index == g10.view_index  # faces the view in which g10 was seen from g00
+
+
+def test_episode_ends_at_the_best_stop_node(world):
+    data, store, _ = world
+    env = NavEnv(data, store)
+    (st,) = env.reset([data.episodes("val_seen")[0]])
+    cs, _ = env.candidates("grid", "g00")
+    st.gmap.observe("g00", 0, [c.viewpoint for c in cs], [c.distance_m for c in cs])
+    env.move(st, "g01")
+    st.gmap.observe("g01", 1, ["g00", "g02", "g11"], [2.0, 2.0, 2.0])
+    st.gmap.stop_prob.update({"g00": 0.7, "g01": 0.2})
+    _end(env, st)
+    assert st.done and st.path[-1] == "g00" and st.viewpoint == "g00"
+
+
+def test_expert_label_rule_first_index_wins_ties(world):
+    data, store, _ = world
+    env = NavEnv(data, store)
+    (st,) = env.reset([data.episodes("val_seen")[0]])  # g00 -> g01 -> g11
+    st.gmap.observe("g00", 0, ["g01", "g10"], [2.0, 2.0])
+    # both ghosts lie on a 4 m path to g11: the first listed wins
+    assert expert_action(st, ["g00", "g10", "g01"]) == 2
+    assert expert_action(st, ["g00", "g01", "g10"]) == 2
+    assert expert_action(st, ["g00", "g20", "g01"]) == 3  # g20 costs 4 + 4 m
+    st.viewpoint = "g11"
+    assert expert_action(st, ["g00", "g01"]) == 0  # at the goal: STOP
+
+
+def test_blind_zeroes_view_latents(world):
+    data, store, _ = world
+    for blind, nonzero in ((False, True), (True, False)):
+        env = NavEnv(data, store, blind=blind)
+        states = env.reset(data.episodes("train")[:2])
+        for s in states:
+            cs, _ = env.candidates("grid", s.viewpoint)
+            s.gmap.observe(s.viewpoint, 0, [c.viewpoint for c in cs], [c.distance_m for c in cs])
+        _, pano = _panorama(env, states, torch.float32)
+        assert bool(pano.view_latents.abs().sum() > 0) == nonzero
+
+
+def test_sampled_rollout_is_repeatable(world):
+    data, store, model = world
+    eps = data.episodes("train")
+    runs = []
+    for _ in range(2):
+        torch.manual_seed(3)
+        runs.append([s.path for s in rollout(model, NavEnv(data, store), eps, "sample").states])
+    assert runs[0] == runs[1]
+    assert np.mean([len(p) for p in runs[0]]) > 1

@@ -1,0 +1,116 @@
+"""BC + DAgger training: the config, the loss combination, learning on a tiny task, the run directory."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from pipeline.datadir import DataDir
+from pipeline.errors import InputError
+from pipeline.store import LatentStore
+from pipeline.synthetic_store import write_random_store
+from policy.env import NavEnv
+from policy.model import GASAPolicy, PolicyConfig
+from policy.rollout import rollout
+from policy.train import batch_at, iteration_loss, train_policy
+from policy.train_config import TrainConfig
+from tests.conftest import REPO
+
+TINY = PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2)
+SPLITS = ["train", "val_seen", "val_unseen"]
+
+
+@pytest.fixture
+def store(grid_dir, tmp_path):
+    return write_random_store(tmp_path / "store", grid_dir, SPLITS, d_model=16, seed=0)
+
+
+def test_import_policy_does_not_import_transformers():
+    code = "import policy, policy.train, policy.evaluate_policy, policy.checkpoint, sys; print('transformers' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_config_presets_load_and_validate():
+    demo = TrainConfig.from_json(REPO / "manifests" / "train_demo.json")
+    official = TrainConfig.from_json(REPO / "manifests" / "train_official.json")
+    assert official == TrainConfig()
+    assert (official.lr, official.batch_size, official.iterations, official.grad_clip) == (1e-5, 2, 200_000, 40.0)
+    assert demo.batch_size >= 16 and demo.iterations < official.iterations
+    assert TrainConfig.from_json(REPO / "manifests" / "train_demo.json", lr=0.5).lr == 0.5
+    with pytest.raises(InputError, match="batch_size"):
+        TrainConfig(batch_size=0)
+    with pytest.raises(InputError, match="unknown field"):
+        TrainConfig.from_dict({"learning_rate": 1.0})
+    with pytest.raises(InputError, match="mode"):
+        TrainConfig(mode="rl")
+
+
+def test_batches_cover_each_epoch_once():
+    seen = [i for k in range(5) for i in batch_at(10, 2, k, seed=1, stream=0)]
+    assert sorted(seen) == list(range(10))
+    assert batch_at(10, 3, 4, 1, 0) == batch_at(10, 3, 4, 1, 0)
+
+
+def test_official_loss_keeps_only_the_dagger_term(grid_dir, store):
+    data, latents = DataDir(grid_dir), LatentStore(store)
+    env = NavEnv(data, latents)
+    torch.manual_seed(0)
+    model = GASAPolicy(TINY, latents.d_model).train()
+    bc_eps, dagger_eps = data.episodes("train")[:4], data.episodes("train")[4:8]
+    torch.manual_seed(5)
+    bc = rollout(model, env, bc_eps, "teacher").loss.item() / 4
+    dagger = rollout(model, env, dagger_eps, "sample").loss.item() / 4
+    cfg = TrainConfig(policy=TINY)
+    torch.manual_seed(5)
+    combined, n = iteration_loss(model, env, (bc_eps, dagger_eps), cfg)
+    torch.manual_seed(5)
+    official, _ = iteration_loss(model, env, (bc_eps, dagger_eps), cfg.replace(official_loss=True))
+    assert n == 8
+    assert combined.item() == pytest.approx(0.2 * bc + dagger, rel=1e-5)
+    assert official.item() == pytest.approx(dagger, rel=1e-5)
+    torch.manual_seed(5)
+    bc_only, n = iteration_loss(model, env, (bc_eps, dagger_eps), cfg.replace(mode="bc"))
+    assert bc_only.item() == pytest.approx(bc, rel=1e-5) and n == 4
+
+
+def test_training_lowers_the_loss_and_writes_the_run(grid_dir, store, tmp_path):
+    cfg = TrainConfig(iterations=150, batch_size=8, lr=1e-3, mode="bc", eval_every=50, eval_batch_size=8,
+                      policy=TINY)  # fmt: skip
+    summary = train_policy(cfg, store, grid_dir, tmp_path / "run", progress=False)
+    rows = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [50, 100, 150]
+    assert rows[-1]["loss"] < 0.6 * rows[0]["loss"]
+    for name in ("last.safetensors", "last.opt.pt", "best.safetensors", "config.json", "learning_curve.png"):
+        assert (tmp_path / "run" / name).is_file(), name
+    assert summary.best_iteration in (50, 100, 150)
+    assert "val_unseen" in summary.table()
+    assert summary.train_episodes_per_s > 0
+
+
+def test_train_fraction_and_blind_are_applied(grid_dir, store, tmp_path):
+    from policy.train import _train_episodes
+
+    cfg = TrainConfig(train_fraction=0.25, policy=TINY)
+    assert len(_train_episodes(cfg, DataDir(grid_dir))) == 4  # 16 episodes
+    blind = TrainConfig(iterations=2, batch_size=2, eval_every=2, blind=True, eval_limit=2, policy=TINY)
+    train_policy(blind, store, grid_dir, tmp_path / "blind", progress=False)
+    saved = json.loads((tmp_path / "blind" / "config.json").read_text())
+    assert saved["train"]["blind"] is True and saved["d_model"] == 16
+
+
+def test_augmentation_file_is_mixed_in(grid_dir, tmp_path):
+    aug = tmp_path / "aug.json"
+    aug.write_text(json.dumps([{"scan": "grid", "path_id": "aug0", "path": ["g00", "g01"], "heading": 0.0,
+                                "instructions": ["go one step"]}]))  # fmt: skip
+    store = write_random_store(tmp_path / "s2", grid_dir, SPLITS, d_model=16, extra_annotations=[aug])
+    cfg = TrainConfig(iterations=2, batch_size=2, eval_every=2, eval_limit=1, aug_path=str(aug), policy=TINY)
+    summary = train_policy(cfg, store, grid_dir, tmp_path / "run", progress=False)
+    assert summary.iterations == 2
+    with pytest.raises(InputError, match="no instruction latents"):
+        bare = write_random_store(tmp_path / "s3", grid_dir, SPLITS, d_model=16)
+        train_policy(cfg, bare, grid_dir, tmp_path / "run2", progress=False)
