@@ -20,8 +20,11 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 DEMO_DIR = Path("demo")
 STORE = Path("runs/demo/latents.zarr")
 RUN = Path("runs/demo/policy")
+DEMO_PRESET = Path(__file__).resolve().parent / "manifests" / "train_demo.json"
 
-DataDirOpt = Annotated[Path, typer.Option("--data-dir", help="R2R-layout data dir (connectivity/, annotations/)")]
+DataDirOpt = Annotated[
+    Path, typer.Option("--data-dir", help="R2R-layout data dir (connectivity/, annotations/)")
+]
 StoreOpt = Annotated[Path, typer.Option(help="zarr latent store")]
 
 
@@ -77,7 +80,13 @@ def candidates(
     cands = scan_candidates(data.graph(scan))
     rows = {
         vp: [
-            {"viewpoint": c.viewpoint, "view_index": c.view_index, "heading": c.heading_rad, "elevation": c.elevation_rad, "distance": c.distance_m}
+            {
+                "viewpoint": c.viewpoint,
+                "view_index": c.view_index,
+                "heading": c.heading_rad,
+                "elevation": c.elevation_rad,
+                "distance": c.distance_m,
+            }
             for c in cs
         ]
         for vp, cs in cands.items()
@@ -93,7 +102,9 @@ def extract(
     data_dir: DataDirOpt = DEMO_DIR,
     store: StoreOpt = STORE,
     backbone: Annotated[str, typer.Option(help="preset in manifests/backbones.json")] = "tiny",
-    backbone_path: Annotated[Path | None, typer.Option(help="local HF dir of the backbone (else HF cache)")] = None,
+    backbone_path: Annotated[
+        Path | None, typer.Option(help="local HF dir of the backbone (else HF cache)")
+    ] = None,
     images: Annotated[str, typer.Option(help="'demo', a view-image dir, or ViT features .h5/.lmdb")] = "demo",
     workers: Annotated[int, typer.Option(help="dask LocalCluster workers (0: this process)")] = 0,
     scheduler: Annotated[str | None, typer.Option(help="address of an existing dask scheduler")] = None,
@@ -110,27 +121,86 @@ def extract(
     typer.echo(run_extract(cfg).paragraph())
 
 
+@app.command("train-policy")
+@_cli
+def train_policy(
+    store: StoreOpt = STORE,
+    data_dir: DataDirOpt = DEMO_DIR,
+    out: Annotated[
+        Path, typer.Option(help="run directory (checkpoints, metrics.jsonl, learning curve)")
+    ] = RUN,
+    preset: Annotated[
+        Path, typer.Option(help="TrainConfig JSON (manifests/train_official.json: the paper's)")
+    ] = DEMO_PRESET,
+    iterations: Annotated[int | None, typer.Option(help="override: optimizer iterations")] = None,
+    batch_size: Annotated[int | None, typer.Option(help="override: episodes per rollout")] = None,
+    lr: Annotated[float | None, typer.Option(help="override: AdamW learning rate")] = None,
+    eval_every: Annotated[int | None, typer.Option(help="override: iterations between evaluations")] = None,
+    mode: Annotated[str | None, typer.Option(help="override: bc+dagger | bc")] = None,
+    ablation: Annotated[str | None, typer.Option(help="override: full | no-policy (paper Tab. 5)")] = None,
+    official_loss: Annotated[bool, typer.Option(help="only L_DAgger, as the official code")] = False,
+    blind: Annotated[bool, typer.Option(help="zero every view latent (vision-free control)")] = False,
+    aug: Annotated[Path | None, typer.Option(help="augmentation file (PREVALENT format), mixed 1:1")] = None,
+    train_fraction: Annotated[
+        float | None, typer.Option(help="override: fraction of train episodes kept")
+    ] = None,
+    seed: Annotated[int | None, typer.Option(help="override: seed")] = None,
+    resume: Annotated[bool, typer.Option(help="continue the run in --out from its last checkpoint")] = False,
+) -> None:
+    """Train the GASA graph policy with BC + DAgger on the cached latents."""
+    from policy.train import train_policy as run
+    from policy.train_config import TrainConfig
+
+    cfg = TrainConfig.from_json(preset, iterations=iterations, batch_size=batch_size, lr=lr, eval_every=eval_every,
+                                mode=mode, official_loss=official_loss or None, blind=blind or None,
+                                aug_path=str(aug) if aug else None, train_fraction=train_fraction, seed=seed,
+                                policy={"ablation": ablation} if ablation else None)  # fmt: skip
+    typer.echo(run(cfg, store, data_dir, out, resume=resume).table())
+
+
 @app.command()
 @_cli
 def evaluate(
     split: Annotated[str, typer.Option(help="split to score")] = "val_unseen",
     data_dir: DataDirOpt = DEMO_DIR,
-    predictions: Annotated[Path | None, typer.Option(help="predictions JSON (R2R leaderboard format or variants)")] = None,
-    output: Annotated[Path | None, typer.Option(help="metrics JSON to write")] = None,
-    allow_partial: Annotated[bool, typer.Option(help="score the episodes present, report the missing")] = False,
+    predictions: Annotated[
+        Path | None, typer.Option(help="predictions JSON (R2R leaderboard format or variants)")
+    ] = None,
+    checkpoint: Annotated[Path | None, typer.Option(help="policy checkpoint: roll it out greedily")] = None,
+    store: StoreOpt = STORE,
+    blind: Annotated[
+        bool | None, typer.Option("--blind/--no-blind", help="zero view latents (default: as trained)")
+    ] = None,
+    output: Annotated[
+        Path | None, typer.Option(help="metrics JSON to write (with --checkpoint: predictions beside it)")
+    ] = None,
+    allow_partial: Annotated[
+        bool, typer.Option(help="score the episodes present, report the missing")
+    ] = False,
 ) -> None:
-    """Score a predictions file (or, with --checkpoint, a trained policy) on a split."""
+    """Score a predictions file, or roll out a trained policy (--checkpoint), on a split."""
     from pipeline.datadir import DataDir
     from pipeline.jsonio import atomic_write_json
     from policy.evaluate import format_table, score_trajectories
-    from policy.predictions import read_predictions
 
-    data = DataDir(data_dir)
-    episodes = data.episodes(split)
-    if predictions is None:
-        raise InputError("--predictions", "give a predictions file to score")
-    trajs, missing = read_predictions(predictions, episodes, data.graph, allow_partial=allow_partial)
-    report = score_trajectories(split, trajs, episodes, data, missing)
+    if (predictions is None) == (checkpoint is None):
+        raise InputError(
+            "--predictions/--checkpoint", "give exactly one of a predictions file or a checkpoint"
+        )
+    missing: list[str] = []
+    if checkpoint is not None:
+        from policy.evaluate_policy import evaluate_checkpoint
+
+        out_dir = output.parent if output else checkpoint.parent
+        report = evaluate_checkpoint(checkpoint, store, data_dir, split, blind=blind, out_dir=out_dir)
+        typer.echo(f"predictions -> {out_dir / f'{split}_predictions.json'}")
+    else:
+        from policy.predictions import read_predictions
+
+        data = DataDir(data_dir)
+        episodes = data.episodes(split)
+        trajs, missing = read_predictions(predictions, episodes, data.graph, allow_partial=allow_partial)
+        report = score_trajectories(split, trajs, episodes, data, missing)
     if output is not None:
         atomic_write_json(output, report.to_json())
     typer.echo(format_table(report))

@@ -244,8 +244,7 @@ def _finalize(store: Path, group, plan: dict, cfg: ExtractConfig, data: DataDir,
     attrs = dict(group.attrs)
     attrs.pop("pending", None)
     attrs["manifest"] = manifest
-    group.attrs.clear()
-    group.attrs.update(attrs)
+    group.attrs.put(attrs)  # one write of zarr.json: a kill never leaves the manifest half-replaced
     atomic_write_json(store / MANIFEST_FILE, manifest)
     zarr.consolidate_metadata(store)
     return manifest

@@ -108,6 +108,11 @@ def _view_unit(ctx: WorkerContext, chunk: int) -> int:
         batch = source.load(scan, vp, all_ix)
         pick = [all_ix.index(int(key[2])) for key in keys[k:j]]
         if batch.vit_features is not None:
+            shape = tuple(batch.vit_features.shape[1:])
+            if shape != (model.n_patches, model.vision_hidden):
+                raise InputError(ctx.images, f"features of shape {shape}, expected ({model.n_patches}, "
+                                 f"{model.vision_hidden}) for backbone {model.name} (tokens x ViT width)",
+                                 record=f"{scan}_{vp}")  # fmt: skip
             feats.extend(batch.vit_features[pick])
         else:
             pixels.extend(batch.pixels[pick])

@@ -224,6 +224,11 @@ class LMDBFeatureSource:
             dtype = value["type"].decode() if isinstance(value["type"], bytes) else value["type"]
             shape = tuple(int(s) for s in value["shape"])
             feats = np.frombuffer(value["data"], dtype=np.dtype(dtype))
+            if feats.size != int(np.prod(shape)):
+                raise InputError(
+                    self.path, f"value holds {feats.size} {dtype} numbers, its shape {list(shape)} needs "
+                    f"{int(np.prod(shape))}", record=key, field="shape",
+                )  # fmt: skip
             feats = feats.reshape(shape)
         except (KeyError, TypeError, ValueError, AttributeError, msgpack.ExtraData) as e:
             raise InputError(

@@ -451,8 +451,7 @@ def _(root, bb):
     return _extract(root, bb, "feats.h5", "no dataset 'zig_v2'", pending_ok=True)
 
 
-@case("h5_wrong_width", xfail="the width check in pipeline/vlm.py image_tokens names 'backbone tiny', not the "
-      "feature file; pipeline/extract_units.py _view_unit should name the source (or check before creating the store)")  # fmt: skip
+@case("h5_wrong_width")
 def _(root, bb):
     write_feature_world(root)
     _rewrite_h5(root, width=64)
@@ -543,7 +542,7 @@ def _(root, bb):
     write_feature_world(root)
     bad = np.zeros((36, 257, 96), np.float16)
     path = _lmdb(root, {"data": bad.tobytes(), "type": "float16", "shape": [36, 257, 95]})
-    return _extract(root, bb, "feats.lmdb", "zig_v0.*not msgpack", images=str(path), pending_ok=True)
+    return _extract(root, bb, "feats.lmdb", "zig_v0.*shape.*holds 888192 float16 numbers", images=str(path), pending_ok=True)
 
 
 @case("lmdb_value_wrong_view_count")

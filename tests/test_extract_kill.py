@@ -64,13 +64,13 @@ elif mode == "timer":  # at a fixed time into the first unit: anywhere inside th
         threading.Timer(float(arg), die).start()
         return real(unit, ctx)
     eu.run_unit = run_unit
-elif mode == "attrs_clear":  # finalize: root attributes half rewritten
+elif mode == "attrs_put":  # finalize: root attributes replaced (one write), _pending.json still there
     from zarr.core.attributes import Attributes
-    real_del = Attributes.__delitem__
-    def delitem(self, key):
-        real_del(self, key)
+    real_put = Attributes.put
+    def put(self, d):
+        real_put(self, d)
         die()
-    Attributes.__delitem__ = delitem
+    Attributes.put = put
 elif mode == "manifest_write":  # finalize: attributes final, manifest.json not written
     real_write = ex.atomic_write_json
     def write(path, obj, **kw):
@@ -163,7 +163,7 @@ def reference(world, tiny_backbone, tmp_path_factory) -> dict[str, bytes]:
     store = tmp_path_factory.mktemp("ref") / "latents.zarr"
     _run(_args(world, store, tiny_backbone, "train"))
     _run(_args(world, store, tiny_backbone, "val_seen"))
-    assert LatentStore(store).n_views > 256 * 2  # three view chunks  # several view chunks
+    assert LatentStore(store).n_views > 256 * 2  # three view chunks
     return _tree(store)
 
 
@@ -181,14 +181,11 @@ def test_killed_at_every_stage_then_rerun_is_byte_identical(world, tiny_backbone
     assert _tree(store) == reference
 
 
-@pytest.mark.xfail(strict=True, reason="pipeline/extract.py _finalize rewrites the root attributes with "
-                   "attrs.clear() + attrs.update() (one write per key): a kill in between drops the old manifest, "
-                   "and the re-run then forgets the earlier splits; attrs.put(attrs) is one atomic write")  # fmt: skip
 def test_killed_while_finalize_rewrites_attributes(world, tiny_backbone, reference, tmp_path):
     store = tmp_path / "latents.zarr"
     _run(_args(world, store, tiny_backbone, "train"))
     val = _args(world, store, tiny_backbone, "val_seen")
-    _killed(val, "attrs_clear")
+    _killed(val, "attrs_put")
     _assert_refused(store)
     _run(val)
     assert _tree(store) == reference
