@@ -91,9 +91,17 @@ class CrossAttention(nn.Module):
         self.out = nn.Linear(hidden, hidden)
 
     def forward(self, x: Tensor, keys: Tensor, values: Tensor, bias: Tensor) -> Tensor:
-        q = split_heads(self.query(x), self.heads)  # [B, h, N, dh]
+        """x [B * G, N, H] against keys/values [B, h, L, dh]: G consecutive rows of x share one episode's
+        instruction (G = 1 for a step of a rollout; G = decisions per episode in the batched loss pass). Queries
+        do not interact in cross-attention, so the G rows are attended as one [G * N]-query sequence without
+        copying the instruction memory G times."""
+        bg, n, hidden = x.shape
+        b = keys.shape[0]
+        if bg % b:
+            raise ValueError(f"cross-attention: {bg} query rows for {b} instruction memories")
+        q = split_heads(self.query(x).reshape(b, (bg // b) * n, hidden), self.heads)  # [B, h, G * N, dh]
         p = self.dropout if self.training else 0.0
-        return self.out(merge_heads(attend(q, keys, values, bias, p, self.kernel)))
+        return self.out(merge_heads(attend(q, keys, values, bias, p, self.kernel)).reshape(bg, n, hidden))
 
 
 class GraphLayer(nn.Module):

@@ -50,6 +50,7 @@ class RolloutResult:
     loss: Tensor  # scalar: cross-entropy against the expert, summed over steps and episodes (0 if no labels)
     states: list[EpisodeState]  # final states; `path` holds every hop, `views` the view faced at each
     decisions: int  # episode-decisions taken (sum over steps of running episodes)
+    log: DecisionLog | None = None  # every decision, for a batched loss pass (see `decisions_loss`)
 
     def trajectories(self) -> list[dict]:
         """R2R leaderboard format: [{"instr_id", "trajectory": [[viewpoint, heading, elevation], ...]}]."""
@@ -75,72 +76,85 @@ def instruction_batch(env: NavEnv, episodes: list[Episode], dtype: torch.dtype) 
     return InstructionBatch(torch.from_numpy(out).to(dtype), torch.from_numpy(mask))
 
 
+def _observations(env: NavEnv, states: list[EpisodeState]):
+    """Candidates, their store rows and location features [c, 14] of each state's current viewpoint."""
+    cands, rows, locs = [], [], []
+    for st in states:
+        cs, r = env.candidates(st.episode.scan, st.viewpoint)
+        loc = np.zeros((len(cs), LOC_DIM), dtype=np.float32)
+        if cs:
+            g, gm = st.graph, st.gmap
+            dist, hops = gm.distances[gm.index[st.viewpoint]], gm.hops(st.viewpoint)
+            idx = [gm.index[x.viewpoint] for x in cs]
+            start = gm.index[st.episode.start]
+            loc[:] = location_features(
+                g.positions[g.index[st.viewpoint]], *view_heading_elevation(st.view_index),
+                g.positions[g.index[st.episode.start]], dist[start], hops[start],
+                g.positions[[g.index[x.viewpoint] for x in cs]], dist[idx], hops[idx],
+            )  # fmt: skip
+        cands.append(cs)
+        rows.append(r)
+        locs.append(loc)
+    return cands, rows, locs
+
+
 def _panorama(env: NavEnv, states: list[EpisodeState], dtype: torch.dtype):
-    """Observe the current viewpoint of each state; build the padded candidate batch."""
-    cands = [env.candidates(st.episode.scan, st.viewpoint) for st in states]
-    b, c = len(states), _round_up(max(len(cs) for cs, _ in cands), CAND_BUCKET)
-    d = env.store.d_model
+    """Candidates of each state and their padded panorama batch."""
+    cands, rows, locs = _observations(env, states)
+    return cands, _panorama_batch(env, rows, locs, dtype)
+
+
+def _panorama_batch(env: NavEnv, rows: list[np.ndarray], locs: list[np.ndarray], dtype: torch.dtype) -> PanoramaBatch:
+    b, c = len(rows), _round_up(max(len(r) for r in rows), CAND_BUCKET)
     loc = np.zeros((b, c, LOC_DIM), dtype=np.float32)
     mask = np.zeros((b, c), dtype=bool)
-    for i, (st, (cs, _)) in enumerate(zip(states, cands, strict=True)):
-        mask[i, : len(cs)] = True
-        if not cs:
-            continue
-        g, gm = st.graph, st.gmap
-        cur = gm.index[st.viewpoint]
-        dist, hops = gm.distances[cur], gm.hops(st.viewpoint)
-        idx = [gm.index[x.viewpoint] for x in cs]
-        start = gm.index[st.episode.start]
-        loc[i, : len(cs)] = location_features(
-            g.positions[g.index[st.viewpoint]], *view_heading_elevation(st.view_index),
-            g.positions[g.index[st.episode.start]], dist[start], hops[start],
-            g.positions[[g.index[x.viewpoint] for x in cs]], dist[idx], hops[idx],
-        )  # fmt: skip
-    views = torch.zeros(b, c, N_QUERY, d, dtype=dtype)
-    rows = np.concatenate([r for _, r in cands]) if any(len(r) for _, r in cands) else np.zeros(0, np.int64)
-    if len(rows) and not env.blind:
-        lat = torch.from_numpy(env.view_latents(rows)).to(dtype)  # [n, Q, D]
-        views[torch.from_numpy(mask)] = lat
-    return [cs for cs, _ in cands], PanoramaBatch(views, torch.from_numpy(loc), torch.from_numpy(mask))
+    for i, (r, lc) in enumerate(zip(rows, locs, strict=True)):
+        mask[i, : len(r)] = True
+        loc[i, : len(r)] = lc
+    views = torch.zeros(b, c, N_QUERY, env.store.d_model, dtype=dtype)
+    flat = np.concatenate(rows)
+    if len(flat) and not env.blind:
+        views[torch.from_numpy(mask)] = torch.from_numpy(env.view_latents(flat)).to(dtype)
+    return PanoramaBatch(views, torch.from_numpy(loc), torch.from_numpy(mask))
 
 
-def _graph(states: list[EpisodeState], node_embeds: Tensor, n_nodes: int) -> GraphBatch:
+def _graph_features(st: EpisodeState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step ids [1 + K], position features [1 + K, 14] and action mask [1 + K] of [STOP] + the map's nodes."""
+    g, gm = st.graph, st.gmap
+    k = len(gm.nodes)
+    cur = gm.index[st.viewpoint]
+    dist, hops = gm.distances[cur], gm.hops(st.viewpoint)
+    start = gm.index[st.episode.start]
+    feats = location_features(
+        g.positions[g.index[st.viewpoint]], *view_heading_elevation(st.view_index),
+        g.positions[g.index[st.episode.start]], dist[start], hops[start],
+        g.positions[[g.index[v] for v in gm.nodes]], dist, hops,
+    )  # fmt: skip
+    pos = np.zeros((k + 1, LOC_DIM), dtype=np.float32)
+    pos[1:] = feats
+    pos[0, :POSE_DIM] = feats[0, :POSE_DIM]  # STOP: start half only
+    step_ids = np.zeros(k + 1, dtype=np.int64)
+    step_ids[1:] = [gm.visited_step.get(v, -1) + 1 for v in gm.nodes]
+    action_mask = np.ones(k + 1, dtype=bool)
+    action_mask[1:] = [v not in gm.visited_step for v in gm.nodes]
+    return step_ids, pos, action_mask
+
+
+def _graph_batch(feats, dists: list[np.ndarray], node_embeds: Tensor, n_nodes: int) -> GraphBatch:
     """[STOP] + graph-map nodes of every state, padded to 1 + n_nodes; node_embeds [b, n_nodes, H]."""
-    b = len(states)
-    n = 1 + n_nodes
+    b, n = len(feats), 1 + n_nodes
     step_ids = np.zeros((b, n), dtype=np.int64)
     pos = np.zeros((b, n, LOC_DIM), dtype=np.float32)
     node_mask = np.zeros((b, n), dtype=bool)
     action_mask = np.zeros((b, n), dtype=bool)
-    dists = np.zeros((b, n, n), dtype=np.float32)
-    for i, st in enumerate(states):
-        g, gm = st.graph, st.gmap
-        k = len(gm.nodes)
-        cur = gm.index[st.viewpoint]
-        dist, hops = gm.distances[cur], gm.hops(st.viewpoint)
-        start = gm.index[st.episode.start]
-        feats = location_features(
-            g.positions[g.index[st.viewpoint]], *view_heading_elevation(st.view_index),
-            g.positions[g.index[st.episode.start]], dist[start], hops[start],
-            g.positions[[g.index[v] for v in gm.nodes]], dist, hops,
-        )  # fmt: skip
-        pos[i, 1 : k + 1] = feats
-        pos[i, 0, :POSE_DIM] = feats[0, :POSE_DIM]  # STOP: start half only
-        visited = np.array([v in gm.visited_step for v in gm.nodes])
-        step_ids[i, 1 : k + 1] = [gm.visited_step.get(v, -1) + 1 for v in gm.nodes]
-        node_mask[i, : k + 1] = True
-        action_mask[i, 0] = True
-        action_mask[i, 1 : k + 1] = ~visited
-        dists[i, 1 : k + 1, 1 : k + 1] = gm.distances
+    dist = np.zeros((b, n, n), dtype=np.float32)
+    for i, ((sid, p, am), dd) in enumerate(zip(feats, dists, strict=True)):
+        k1 = len(sid)
+        step_ids[i, :k1], pos[i, :k1], node_mask[i, :k1], action_mask[i, :k1] = sid, p, True, am
+        dist[i, 1:k1, 1:k1] = dd
     embeds = torch.cat([node_embeds.new_zeros(b, 1, node_embeds.shape[-1]), node_embeds], dim=1)
-    return GraphBatch(
-        embeds,
-        torch.from_numpy(step_ids),
-        torch.from_numpy(pos),
-        torch.from_numpy(node_mask),
-        torch.from_numpy(action_mask),
-        torch.from_numpy(dists),
-    )
+    return GraphBatch(embeds, torch.from_numpy(step_ids), torch.from_numpy(pos), torch.from_numpy(node_mask),
+                      torch.from_numpy(action_mask), torch.from_numpy(dist))  # fmt: skip
 
 
 def _end(env: NavEnv, st: EpisodeState, to_best_stop: bool = True) -> None:
@@ -162,20 +176,125 @@ def rollout(
     bf16: bool = True,
     with_loss: bool | None = None,
 ) -> RolloutResult:
-    """Run one batch of episodes to the end; see the module docstring. `with_loss` defaults to training modes."""
+    """Run one batch of episodes to the end; see the module docstring. `with_loss` defaults to training modes.
+
+    The whole rollout runs inside ONE autocast region: autocast caches the bf16 copy of every weight for the
+    region, so each weight is cast once per rollout (and its gradient copied back once) instead of at every
+    step; per-step casts and grad copies of the ~47M weights were a quarter of the training time.
+    """
     if feedback not in FEEDBACKS:
         raise ValueError(f"rollout: feedback must be one of {FEEDBACKS}, got {feedback!r}")
+    with autocast_context(bf16)():
+        return _rollout(model, env, episodes, feedback, max_steps=max_steps, bf16=bf16, with_loss=with_loss)
+
+
+class DecisionLog:
+    """What the loss pass needs to recompute every decision of a rollout in ONE batched forward.
+
+    Per decision s: the episode's batch index, the candidates' store rows and location features, the graph
+    features, the expert label, and the node-embedding recipe: node j of decision s is the mean of the
+    candidate embeddings (decision s', candidate c') listed for it (a visited node: its candidates at its last
+    visit; a ghost node: every observation of it so far), exactly the sums/counts of the sequential rollout.
+    """
+
+    def __init__(self) -> None:
+        self.episode: list[int] = []
+        self.cand_rows: list[np.ndarray] = []  # [c_s] store rows
+        self.cand_loc: list[np.ndarray] = []  # [c_s, 14]
+        self.step_ids: list[np.ndarray] = []  # [1 + k_s]
+        self.pos: list[np.ndarray] = []  # [1 + k_s, 14]
+        self.action_mask: list[np.ndarray] = []  # [1 + k_s]
+        self.dists: list[np.ndarray] = []  # [k_s, k_s]
+        self.recipe: list[list[tuple[int, int, int, float]]] = []  # (node j, decision s', candidate c', weight)
+        self.labels: list[int] = []
+        self.inline_ce: list[float] = []  # cross-entropy of the collection pass's own logits (when it ran the model)
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+
+def decisions_loss(model: GASAPolicy, env: NavEnv, episodes: list[Episode], log: DecisionLog, bf16: bool,
+                   weights: Tensor | None = None) -> Tensor:  # fmt: skip
+    """Sum over logged decisions of (weight x) cross-entropy against the expert label, in one batched forward.
+
+    Same function of the weights as summing the sequential rollout's per-step losses (the trajectory is fixed
+    by the log), but one forward/backward over S = all decisions: GEMMs S times taller, one gradient
+    accumulation per weight instead of one per step, and no autograd graph kept across Python steps.
+    """
+    if not len(log):
+        return torch.zeros(())
+    dtype = torch.bfloat16 if bf16 else torch.float32
+    # slots episode-major, G per episode (G = most decisions of an episode): the cross-attention then reads each
+    # episode's instruction memory once for all its decisions (layers.CrossAttention); empty slots weigh 0
+    b = len(episodes)
+    t_of = np.zeros(len(log), np.int64)
+    seen = np.zeros(b, np.int64)
+    for s, e in enumerate(log.episode):
+        t_of[s], seen[e] = seen[e], seen[e] + 1
+    g = int(seen.max())
+    slot = np.asarray(log.episode) * g + t_of  # [S] slot of each decision
+    n_dec = b * g
+    c = _round_up(max(len(r) for r in log.cand_rows), CAND_BUCKET)
+    k = _round_up(max(len(m) - 1 for m in log.action_mask), NODE_BUCKET)
+    d, h = env.store.d_model, model.cfg.hidden
+    loc = np.zeros((n_dec, c, LOC_DIM), np.float32)
+    cmask = np.zeros((n_dec, c), bool)
+    step_ids = np.zeros((n_dec, 1 + k), np.int64)
+    pos = np.zeros((n_dec, 1 + k, LOC_DIM), np.float32)
+    node_mask = np.zeros((n_dec, 1 + k), bool)
+    node_mask[:, 0] = True
+    action_mask = node_mask.copy()
+    dists = np.zeros((n_dec, 1 + k, 1 + k), np.float32)
+    labels = np.zeros(n_dec, np.int64)
+    wts = np.zeros(n_dec, np.float32)
+    tgt, src, w = [], [], []
+    for s in range(len(log)):
+        z = int(slot[s])
+        nc, nk = len(log.cand_rows[s]), len(log.action_mask[s]) - 1
+        loc[z, :nc], cmask[z, :nc] = log.cand_loc[s], True
+        step_ids[z, : nk + 1], pos[z, : nk + 1] = log.step_ids[s], log.pos[s]
+        node_mask[z, : nk + 1], action_mask[z, : nk + 1] = True, log.action_mask[s]
+        dists[z, 1 : nk + 1, 1 : nk + 1] = log.dists[s]
+        labels[z] = log.labels[s]
+        wts[z] = 1.0 if weights is None else float(weights[s])
+        for j, s2, c2, wt in log.recipe[s]:
+            tgt.append(z * k + j)
+            src.append(int(slot[s2]) * c + c2)
+            w.append(wt)
+    views = torch.zeros(n_dec, c, N_QUERY, d, dtype=dtype)
+    rows = np.concatenate([log.cand_rows[s] for s in np.argsort(slot, kind="stable")])
+    if len(rows) and not env.blind:
+        views[torch.from_numpy(cmask)] = torch.from_numpy(env.view_latents(rows)).to(dtype)
+    with autocast_context(bf16)():
+        cand = model.encode_panorama(PanoramaBatch(views, torch.from_numpy(loc), torch.from_numpy(cmask))).float()
+        flat = cand.reshape(n_dec * c, h)
+        nodes = flat.new_zeros(n_dec * k, h)
+        if tgt:
+            nodes = nodes.index_add(0, torch.tensor(tgt), flat[torch.tensor(src)] * torch.tensor(w)[:, None])
+        embeds = torch.cat([nodes.new_zeros(n_dec, 1, h), nodes.view(n_dec, k, h)], dim=1)
+        graph = GraphBatch(embeds, torch.from_numpy(step_ids), torch.from_numpy(pos), torch.from_numpy(node_mask),
+                           torch.from_numpy(action_mask), torch.from_numpy(dists))  # fmt: skip
+        memory = model.encode_instruction(instruction_batch(env, episodes, dtype))
+        logits = model.score_nodes(graph, memory).float()  # [B * G, 1 + K]
+    ce = F.cross_entropy(logits, torch.from_numpy(labels), reduction="none")  # [B * G]
+    return (ce * torch.from_numpy(wts)).sum()
+
+
+def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss) -> RolloutResult:
+    """Collect: step all episodes (the model is called only when it chooses: sample/argmax), logging each
+    decision; then, if `with_loss`, recompute the logged decisions' loss in one batched pass."""
     training = feedback != "argmax"
     with_loss = training if with_loss is None else with_loss
-    autocast = autocast_context(bf16)
     dtype = torch.bfloat16 if bf16 else torch.float32
     states = env.reset(episodes)
     b, h = len(states), model.cfg.hidden
-    with autocast():
-        memory = model.encode_instruction(instruction_batch(env, episodes, dtype))
-    sums = torch.zeros(b, 0, h)  # [B, K, H] node embedding sums
+    uses_model = feedback != "teacher"
+    log = DecisionLog()
+    recipes: list[dict[int, list[tuple[int, int]]]] = [{} for _ in states]  # per episode: node -> [(s', c')]
+    with torch.no_grad():
+        memory = model.encode_instruction(instruction_batch(env, episodes, dtype)) if uses_model else None
+    sums = torch.zeros(b, 0, h)  # [B, K, H] node embedding sums (sequential inference path)
     counts = np.zeros((b, 0), dtype=np.float32)  # [B, K]
-    loss = torch.zeros(())
     decisions = 0
     for t in range(max_steps):
         run = [i for i, st in enumerate(states) if not st.done]
@@ -185,56 +304,76 @@ def rollout(
         for st in sts:
             cs, _ = env.candidates(st.episode.scan, st.viewpoint)
             st.gmap.observe(st.viewpoint, t, [c.viewpoint for c in cs], [c.distance_m for c in cs])
-        cands, pano = _panorama(env, sts, dtype)
-        with autocast():
-            cand_emb = model.encode_panorama(pano).float()  # [b, C, H]
+        cands, rows, loc = _observations(env, sts)
         k = _round_up(max(len(states[i].gmap.nodes) for i in run), NODE_BUCKET)
-        if k > sums.shape[1]:
-            sums = torch.cat([sums, sums.new_zeros(b, k - sums.shape[1], h)], dim=1)
-            counts = np.concatenate([counts, np.zeros((b, k - counts.shape[1]), np.float32)], axis=1)
-        kk = sums.shape[1]
-        n_cand = pano.mask.sum(1, keepdim=True).clamp(min=1).float()  # [b, 1]
-        visited_emb = cand_emb.sum(1) / n_cand  # [b, H]
-        v_rows, g_rows, g_src = [], [], []
+        # node recipes (for the loss pass) and graph features of this decision
+        s0 = len(log)
         for j, (i, st) in enumerate(zip(run, sts, strict=True)):
-            gm = st.gmap
-            v_rows.append(i * kk + gm.index[st.viewpoint])
-            counts[i, gm.index[st.viewpoint]] = 1.0
+            gm, rec = st.gmap, recipes[i]
+            rec[gm.index[st.viewpoint]] = [(s0 + j, c) for c in range(len(cands[j]))]
             for c, cand in enumerate(cands[j]):
                 if cand.viewpoint not in gm.visited_step:
-                    g_rows.append(i * kk + gm.index[cand.viewpoint])
-                    g_src.append(j * pano.mask.shape[1] + c)
-                    counts[i, gm.index[cand.viewpoint]] += 1.0
-        flat = sums.reshape(b * kk, h).index_copy(0, torch.tensor(v_rows), visited_emb)
-        if g_rows:
-            flat = flat.index_add(0, torch.tensor(g_rows), cand_emb.reshape(-1, h)[torch.tensor(g_src)])
-        sums = flat.view(b, kk, h)
-        run_t = torch.tensor(run)
-        node_embeds = sums[run_t, :k] / torch.from_numpy(np.maximum(counts[run, :k], 1.0))[..., None]
-        graph = _graph(sts, node_embeds, k)
-        mem = memory if len(run) == b else memory.select(run_t)
-        with autocast():
-            logits = model.score_nodes(graph, mem).float()  # [b, 1 + k]
-        probs = logits.detach().softmax(-1)
+                    rec.setdefault(gm.index[cand.viewpoint], []).append((s0 + j, c))
+        feats = [_graph_features(st) for st in sts]
+        labels = [expert_action(st, st.gmap.nodes) for st in sts]
+        for j, (i, st) in enumerate(zip(run, sts, strict=True)):
+            rec = recipes[i]
+            log.episode.append(i)
+            log.cand_rows.append(rows[j])
+            log.cand_loc.append(loc[j])
+            log.step_ids.append(feats[j][0])
+            log.pos.append(feats[j][1])
+            log.action_mask.append(feats[j][2])
+            log.dists.append(st.gmap.distances.astype(np.float32))
+            log.recipe.append([(n, s2, c2, 1.0 / len(src)) for n, src in rec.items() for s2, c2 in src])
+            log.labels.append(labels[j])
         decisions += len(run)
-        labels = None
-        if with_loss or feedback == "teacher":
-            labels = torch.tensor([expert_action(st, st.gmap.nodes) for st in sts])
-        if with_loss:
-            loss = loss + F.cross_entropy(logits, labels, reduction="sum")
+        probs = None
+        if uses_model:
+            with torch.no_grad():
+                pano = _panorama_batch(env, rows, loc, dtype)
+                cand_emb = model.encode_panorama(pano).float()  # [b, C, H]
+                if k > sums.shape[1]:
+                    sums = torch.cat([sums, sums.new_zeros(b, k - sums.shape[1], h)], dim=1)
+                    counts = np.concatenate([counts, np.zeros((b, k - counts.shape[1]), np.float32)], axis=1)
+                kk = sums.shape[1]
+                n_cand = pano.mask.sum(1, keepdim=True).clamp(min=1).float()  # [b, 1]
+                visited_emb = cand_emb.sum(1) / n_cand  # [b, H]
+                v_rows, g_rows, g_src = [], [], []
+                for j, (i, st) in enumerate(zip(run, sts, strict=True)):
+                    gm = st.gmap
+                    v_rows.append(i * kk + gm.index[st.viewpoint])
+                    counts[i, gm.index[st.viewpoint]] = 1.0
+                    for c, cand in enumerate(cands[j]):
+                        if cand.viewpoint not in gm.visited_step:
+                            g_rows.append(i * kk + gm.index[cand.viewpoint])
+                            g_src.append(j * pano.mask.shape[1] + c)
+                            counts[i, gm.index[cand.viewpoint]] += 1.0
+                flat = sums.reshape(b * kk, h).index_copy(0, torch.tensor(v_rows), visited_emb)
+                if g_rows:
+                    flat = flat.index_add(0, torch.tensor(g_rows), cand_emb.reshape(-1, h)[torch.tensor(g_src)])
+                sums = flat.view(b, kk, h)
+                run_t = torch.tensor(run)
+                node_embeds = sums[run_t, :k] / torch.from_numpy(np.maximum(counts[run, :k], 1.0))[..., None]
+                graph = _graph_batch(feats, [st.gmap.distances for st in sts], node_embeds, k)
+                mem = memory if len(run) == b else memory.select(run_t)
+                logits = model.score_nodes(graph, mem).float()  # [b, 1 + k]
+                probs = logits.softmax(-1)
+                log.inline_ce.extend(F.cross_entropy(logits, torch.tensor(labels), reduction="none").tolist())
         if feedback == "teacher":
             actions = labels
         elif feedback == "sample":
-            actions = torch.multinomial(probs, 1).squeeze(1)
+            actions = torch.multinomial(probs, 1).squeeze(1).tolist()
         else:
-            actions = logits.argmax(-1)
-        no_left = ~graph.action_mask[:, 1:].any(1)
+            actions = probs.argmax(-1).tolist()
         for j, st in enumerate(sts):
-            st.gmap.stop_prob[st.viewpoint] = float(probs[j, 0])
+            if probs is not None:
+                st.gmap.stop_prob[st.viewpoint] = float(probs[j, 0])
             a = int(actions[j])
             stop = st.viewpoint == st.episode.goal if training else a == 0
-            if stop or bool(no_left[j]) or t == max_steps - 1:
+            if stop or not feats[j][2][1:].any() or t == max_steps - 1:
                 _end(env, st, to_best_stop=not training)
             elif a > 0:
                 env.move(st, st.gmap.nodes[a - 1])
-    return RolloutResult(loss, states, decisions)
+    loss = decisions_loss(model, env, episodes, log, bf16) if with_loss else torch.zeros(())
+    return RolloutResult(loss, states, decisions, log)

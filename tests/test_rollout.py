@@ -125,3 +125,12 @@ def test_sampled_rollout_is_repeatable(world):
         runs.append([s.path for s in rollout(model, NavEnv(data, store), eps, "sample").states])
     assert runs[0] == runs[1]
     assert np.mean([len(p) for p in runs[0]]) > 1
+
+
+def test_batched_loss_pass_equals_the_sequential_decisions(world):
+    """The loss recomputed in one batched pass from the log = the per-step losses of the sequential forward."""
+    data, store, model = world
+    eps = data.episodes("train")[:6]
+    res = rollout(model, NavEnv(data, store), eps, "argmax", with_loss=True, bf16=False)
+    assert len(res.log) == res.decisions > len(eps)
+    assert res.loss.item() == pytest.approx(sum(res.log.inline_ce), rel=1e-4)
