@@ -18,7 +18,7 @@ setup: $(BIN)/navgpt2
 
 # demo world -> extract (all splits) -> train the policy -> evaluate on val_unseen
 demo: setup
-	$(BIN)/navgpt2 demo --out $(DEMO) --run $(RUN)
+	$(BIN)/navgpt2 demo --world $(DEMO) --run $(RUN)
 
 test: setup
 	$(BIN)/python -m pytest -q

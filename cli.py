@@ -208,5 +208,50 @@ def evaluate(
         typer.echo(f"{len(missing)} episodes had no prediction and were not scored")
 
 
+@app.command()
+@_cli
+def reason(
+    episode: Annotated[list[str] | None, typer.Option(help="instr_id to explain (repeatable)")] = None,
+    split: Annotated[str | None, typer.Option(help="or: every episode of a split (see --limit)")] = None,
+    limit: Annotated[int, typer.Option(help="with --split: the first N episodes (0 = all)")] = 0,
+    checkpoint: Annotated[Path, typer.Option(help="policy checkpoint")] = RUN / "best.safetensors",
+    store: StoreOpt = STORE,
+    data_dir: DataDirOpt = DEMO_DIR,
+    backbone: Annotated[str | None, typer.Option(help="VLM preset (default: the store's)")] = None,
+    backbone_path: Annotated[Path | None, typer.Option(help="local HF dir of the backbone")] = None,
+    images: Annotated[str, typer.Option(help="'demo', a view-image dir, or ViT features .h5/.lmdb")] = "demo",
+    num_beams: Annotated[int, typer.Option(help="beam width (official 5)")] = 5,
+    repetition_penalty: Annotated[float, typer.Option(help="official 1.5")] = 1.5,
+    max_new_tokens: Annotated[int, typer.Option(help="official 256")] = 256,
+    length_penalty: Annotated[float, typer.Option(help="official 1.0")] = 1.0,
+    out: Annotated[Path | None, typer.Option(help="write reasoning.jsonl, map PNGs and HTML pages here")] = None,
+) -> None:
+    """Explain each step of the policy's rollout with the frozen LLM (the paper's joint prompt); report how often
+    the reasoning agrees with the action."""
+    from policy.reason import ReasonConfig, run_reason
+
+    if limit < 0:
+        raise InputError("--limit", f"expected >= 0, got {limit}")
+    cfg = ReasonConfig(checkpoint, store, data_dir, backbone, backbone_path, images, num_beams, repetition_penalty,
+                       max_new_tokens, length_penalty, out)  # fmt: skip
+    typer.echo(run_reason(cfg, instr_ids=episode, split=split, limit=limit, echo=typer.echo).summary())
+
+
+@app.command()
+@_cli
+def demo(
+    world: Annotated[Path, typer.Option(help="demo world dir")] = DEMO_DIR,
+    run: Annotated[Path, typer.Option(help="store and policy run dir")] = RUN.parent,
+    seed: Annotated[int, typer.Option(help="world and training seed")] = 0,
+    size: Annotated[str, typer.Option(help="default | tiny")] = "default",
+    workers: Annotated[int, typer.Option(help="extraction dask workers (0: this process)")] = 0,
+    iterations: Annotated[int | None, typer.Option(help="override the demo preset's iterations")] = None,
+) -> None:
+    """The main job: demo world -> extract latents -> train the policy -> evaluate on val_unseen (resumable)."""
+    from policy.demo_job import DemoConfig, run_demo
+
+    typer.echo(run_demo(DemoConfig(world, run, seed, size, workers, iterations=iterations), echo=typer.echo))
+
+
 if __name__ == "__main__":
     app()

@@ -207,6 +207,9 @@ class DecisionLog:
         self.dists: list[np.ndarray] = []  # [k_s, k_s]
         self.recipe: list[list[tuple[int, int, int, float]]] = []  # (node j, decision s', candidate c', weight)
         self.labels: list[int] = []
+        self.viewpoint: list[str] = []  # where the agent stood
+        self.view_index: list[int] = []  # the view it faced
+        self.chosen: list[str | None] = []  # the node it chose (None = STOP or episode end)
         self.inline_ce: list[float] = []  # cross-entropy of the collection pass's own logits (when it ran the model)
 
     def __len__(self) -> int:
@@ -367,9 +370,12 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss) -> R
         else:
             actions = probs.argmax(-1).tolist()
         for j, st in enumerate(sts):
+            log.viewpoint.append(st.viewpoint)
+            log.view_index.append(st.view_index)
             if probs is not None:
                 st.gmap.stop_prob[st.viewpoint] = float(probs[j, 0])
             a = int(actions[j])
+            log.chosen.append(st.gmap.nodes[a - 1] if a > 0 else None)
             stop = st.viewpoint == st.episode.goal if training else a == 0
             if stop or not feats[j][2][1:].any() or t == max_steps - 1:
                 _end(env, st, to_best_stop=not training)

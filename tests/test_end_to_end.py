@@ -1,0 +1,80 @@
+"""The whole pipeline through the real CLI on the tiny demo world: demo-world -> extract -> train-policy ->
+evaluate --checkpoint -> reason. Small, but every stage runs the code a user runs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+
+TINY_POLICY = {"iterations": 4, "batch_size": 4, "lr": 1e-3, "eval_every": 2, "eval_batch_size": 8, "eval_limit": 8,
+               "policy": {"hidden": 32, "heads": 2, "ffn": 64, "pano_layers": 1, "graph_layers": 2, "dropout": 0.0}}  # fmt: skip
+
+
+def _ok(*args: str) -> str:
+    r = CliRunner().invoke(app, list(args))
+    assert r.exit_code == 0, f"{args[0]}: {r.output}\n{r.stderr if hasattr(r, 'stderr') else ''}"
+    return r.output
+
+
+@pytest.fixture(scope="module")
+def pipeline_run(tmp_path_factory, tiny_backbone) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("e2e")
+    world, store, run = root / "world", root / "latents.zarr", root / "run"
+    _ok("demo-world", "--out", str(world), "--size", "tiny")
+    for split in ("val_unseen", "val_seen", "train"):
+        _ok("extract", "--split", split, "--data-dir", str(world), "--store", str(store),
+            "--backbone-path", str(tiny_backbone))  # fmt: skip
+    preset = root / "preset.json"
+    preset.write_text(json.dumps(TINY_POLICY))
+    out = _ok("train-policy", "--store", str(store), "--data-dir", str(world), "--out", str(run), "--preset", str(preset))
+    return {"world": world, "store": store, "run": run, "train_output": out, "backbone": tiny_backbone}
+
+
+def test_training_writes_checkpoints_metrics_and_curve(pipeline_run):
+    run = pipeline_run["run"]
+    for name in ("best.safetensors", "last.safetensors", "config.json", "metrics.jsonl", "learning_curve.png"):
+        assert (run / name).is_file(), name
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [x["iteration"] for x in lines] == [2, 4]
+    assert set(lines[0]["splits"]) == {"val_seen", "val_unseen"}
+    assert "val_unseen" in pipeline_run["train_output"]
+
+
+def test_evaluate_checkpoint_writes_leaderboard_predictions(pipeline_run):
+    run, world = pipeline_run["run"], pipeline_run["world"]
+    out = _ok("evaluate", "--checkpoint", str(run / "best.safetensors"), "--store", str(pipeline_run["store"]),
+              "--data-dir", str(world), "--split", "val_unseen", "--output", str(run / "m.json"))  # fmt: skip
+    preds = json.loads((run / "val_unseen_predictions.json").read_text())
+    episodes = json.loads((world / "annotations" / "R2R_val_unseen.json").read_text())
+    assert len(preds) == sum(len(e["instructions"]) for e in episodes)
+    assert all(len(step) == 3 for p in preds for step in p["trajectory"])
+    metrics = json.loads((run / "m.json").read_text())["metrics"]
+    assert 0.0 <= metrics["SR"] <= 100.0 and "SR" in out
+    # the same predictions scored by the predictions path give the same numbers
+    _ok("evaluate", "--predictions", str(run / "val_unseen_predictions.json"), "--data-dir", str(world),
+        "--split", "val_unseen", "--output", str(run / "m2.json"))  # fmt: skip
+    assert json.loads((run / "m2.json").read_text())["metrics"] == metrics
+
+
+def test_reason_explains_every_step_and_writes_the_page(pipeline_run, tmp_path):
+    world = pipeline_run["world"]
+    ep = json.loads((world / "annotations" / "R2R_val_unseen.json").read_text())[0]
+    iid = f"{ep['path_id']}_0"
+    out = _ok("reason", "--episode", iid, "--checkpoint", str(pipeline_run["run"] / "best.safetensors"),
+              "--store", str(pipeline_run["store"]), "--data-dir", str(world),
+              "--backbone-path", str(pipeline_run["backbone"]), "--num-beams", "1", "--max-new-tokens", "4",
+              "--out", str(tmp_path))  # fmt: skip
+    steps = [json.loads(x) for x in (tmp_path / "reasoning.jsonl").read_text().splitlines()]
+    assert steps and all(s["instr_id"] == iid for s in steps)
+    assert [s["step"] for s in steps] == list(range(len(steps)))
+    assert all(s["agreement"] in ("agree", "disagree", "no commitment") for s in steps)
+    page = (tmp_path / f"{iid}.html").read_text()
+    assert page.count("<h3>step") == len(steps)
+    assert page.count("data:image/png;base64") == 1 + sum(len(s["candidates"]) for s in steps)
+    assert (tmp_path / f"{iid}_map.png").stat().st_size > 1000
+    assert "agreement" in out
