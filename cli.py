@@ -29,7 +29,8 @@ StoreOpt = Annotated[Path, typer.Option(help="zarr latent store")]
 
 
 def _cli(fn):
-    """Turn InputError into `error: <file>: <what>` on stderr with exit code 2, never a traceback."""
+    """Turn InputError, and OS errors such as an unwritable directory or a full disk, into one line
+    `error: <file>: <what>` on stderr with exit code 2, never a traceback."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -38,6 +39,10 @@ def _cli(fn):
             return fn(*args, **kwargs)
         except InputError as e:
             typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(2) from None
+        except OSError as e:  # PermissionError, ENOSPC, ...: the writes before it were atomic, nothing is half-written
+            where = e.filename or "output"
+            typer.echo(f"error: {where}: {e.strerror or e}", err=True)
             raise typer.Exit(2) from None
 
     return wrapper

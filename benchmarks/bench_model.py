@@ -116,6 +116,34 @@ def bench_config(attention: str, dtype: str, repeats: int, steps: int) -> dict[s
         loss.backward()
         optimizer_step()
 
+    # what training runs now (policy/rollout.py decisions_loss): all `steps` decisions of the B episodes in ONE
+    # forward over B * steps rows, cross-attention grouped per episode; one backward, one clip + AdamW
+    rep = lambda t: t.repeat_interleave(steps, 0)  # noqa: E731  [B, ...] -> [B * steps, ...], episode-major
+    pano_s = PanoramaBatch(*(rep(t) for t in pano))
+    g_s = {k: rep(v) for k, v in g.items()}
+
+    def batched_loss() -> torch.Tensor:
+        cand = model.encode_panorama(pano_s)
+        nodes = torch.cat([cand.new_zeros(cand.shape[0], 1, cand.shape[-1]), cand, g_s["old_nodes"].to(cand.dtype)], 1)
+        graph = GraphBatch(nodes, g_s["step_ids"], g_s["pos_features"], g_s["node_mask"], g_s["action_mask"],
+                           g_s["distances_m"])  # fmt: skip
+        logits = model.score_nodes(graph, model.encode_instruction(instr))
+        return F.cross_entropy(logits, g_s["target"], reduction="sum") / B
+
+    def episode_batched() -> None:  # a teacher-forcing (BC) rollout: the trajectory needs no model call
+        opt.zero_grad(set_to_none=True)
+        with autocast():
+            loss = batched_loss()
+        loss.backward()
+        optimizer_step()
+
+    def episode_dagger() -> None:  # a sampled (DAgger) rollout: `steps` no-grad decisions, then the batched pass
+        with torch.no_grad(), autocast():
+            memory = model.encode_instruction(instr)
+            for _ in range(steps):
+                decision_loss(model, memory, pano, g)
+        episode_batched()
+
     def eval_step() -> None:
         with torch.no_grad(), autocast():
             decision_loss(model, model.encode_instruction(instr), pano, g)
@@ -125,6 +153,8 @@ def bench_config(attention: str, dtype: str, repeats: int, steps: int) -> dict[s
     fwd_bwd_ms = timed(lambda: forward().backward(), repeats)
     opt_ms = timed(optimizer_step, repeats)
     episode_ms = timed(episode, max(3, repeats // 3))
+    batched_ms = timed(episode_batched, max(3, repeats // 3))
+    dagger_ms = timed(episode_dagger, max(3, repeats // 3))
     model.eval()
     eval_ms = timed(eval_step, repeats)
     with torch.no_grad(), autocast():
@@ -141,6 +171,9 @@ def bench_config(attention: str, dtype: str, repeats: int, steps: int) -> dict[s
         "backward_ms": fwd_bwd_ms - fwd_ms,
         "clip_adamw_ms": opt_ms,
         "episode_ms": episode_ms,
+        "episode_batched_bc_ms": batched_ms,
+        "episode_batched_dagger_ms": dagger_ms,
+        "iteration_ms": batched_ms + dagger_ms,  # one BC + one DAgger rollout of B episodes each
         "eval_step_ms": eval_ms,
         "eval_step_cached_instruction_ms": eval_ms_no_instr,
     }
@@ -183,6 +216,8 @@ def main() -> None:
                 "forward_gflops_per_s": fwd_gflops,
                 "train_gflops_per_s_3x": train_gflops,
                 "episodes_per_s": B / r["episode_ms"] * 1e3,
+                "train_episodes_per_s": 2 * B / r["iteration_ms"] * 1e3,
+                "speedup_train_episodes_vs_official_est": official_episode / (r["iteration_ms"] / 2),
                 "speedup_step_vs_official": OFFICIAL_MS[dtype] / r["step_ms"],
                 "speedup_episode_vs_official_est": official_episode / r["episode_ms"],
             }
@@ -197,6 +232,12 @@ def main() -> None:
                 f"  episode ({args.steps} decisions, 1 backward, 1 AdamW) {r['episode_ms']:.1f} ms = "
                 f"{r['episodes_per_s']:.1f} episodes/s; official est. {official_episode:.0f} ms -> "
                 f"x{r['speedup_episode_vs_official_est']:.2f}"
+            )
+            print(
+                f"  training as it runs (batched loss pass): BC rollout {r['episode_batched_bc_ms']:.1f} ms, DAgger "
+                f"rollout {r['episode_batched_dagger_ms']:.1f} ms -> {r['train_episodes_per_s']:.1f} episodes/s; "
+                f"official est. {B / official_episode * 1e3:.2f} episodes/s -> "
+                f"x{r['speedup_train_episodes_vs_official_est']:.2f}"
             )
             print(
                 f"  eval step {r['eval_step_ms']:.1f} ms ({r['eval_step_cached_instruction_ms']:.1f} ms with "

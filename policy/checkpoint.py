@@ -2,10 +2,13 @@
 
 Files of a run directory:
     last.safetensors   weights (fp32) + metadata: train/policy config, store identity, d_model, iteration
-    last.opt.pt        optimizer state, RNG states, loop state (for a bit-identical `resume`)
+    last.opt.pt        training state: weights, optimizer, RNG and loop state (for a bit-identical `resume`);
+                       read with `torch.load(weights_only=True)`, so it can hold no pickled objects
     best.safetensors   weights with the best `best_metric` on `best_split`
     config.json        the same configs and store identity, readable without torch
-Every write is atomic (temp file + os.replace), so a crash leaves the previous checkpoint intact.
+Every write is atomic (temp file + os.replace), so a crash leaves the previous checkpoint intact. A resume starts
+from last.opt.pt alone (it carries its own copy of the weights), so a kill between the two writes of
+`save_checkpoint` leaves a resumable pair: the run continues from the older, complete training state.
 
 A checkpoint is refused (InputError naming the file and field) against a store with another identity hash
 (backbone, prompts, dtype, image source, schema) or another latent width.
@@ -59,14 +62,16 @@ def save_weights(path: Path, model: GASAPolicy, cfg: TrainConfig, store: LatentS
 
 def save_checkpoint(run_dir: Path, model: GASAPolicy, opt: torch.optim.Optimizer, cfg: TrainConfig,
                     store: LatentStore, iteration: int, loop_state: dict[str, Any]) -> None:  # fmt: skip
-    """last.safetensors + last.opt.pt (optimizer, RNG, `loop_state`); weights first, so the pair is never
-    newer in its optimizer half than in its weights (resume checks both iterations)."""
+    """last.safetensors, then last.opt.pt (weights, optimizer, RNG, `loop_state`): the training state is
+    complete in the second file alone, so resume never depends on the two writes both having happened."""
     save_weights(run_dir / LAST, model, cfg, store, iteration)
     buf = io.BytesIO()
+    model_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     torch.save(
-        {"iteration": iteration, "optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state(), "loop": loop_state},
+        {"iteration": iteration, "model": model_state, "optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state(),
+         "loop": loop_state},
         buf,
-    )
+    )  # fmt: skip
     atomic_write_bytes(run_dir / OPT, buf.getvalue())
 
 
@@ -124,12 +129,25 @@ def load_policy(path: str | Path, store: LatentStore) -> tuple[GASAPolicy, Check
     return model.eval(), meta
 
 
+TRAINING_STATE_KEYS = ("iteration", "optimizer", "torch_rng", "loop")
+
+
 def load_training_state(run_dir: Path) -> dict[str, Any]:
+    """last.opt.pt, unpickled with `weights_only=True` (tensors, dicts, lists, numbers only: no arbitrary objects);
+    anything else, a truncated file or a missing key is an InputError naming the file."""
     path = run_dir / OPT
     try:
-        return torch.load(path, weights_only=True)
+        state = torch.load(path, weights_only=True, map_location="cpu")
     except FileNotFoundError:
         raise InputError(path, "no optimizer state to resume from; start without resume") from None
+    except Exception as e:  # UnpicklingError (a non-allowlisted object), RuntimeError / EOFError (truncated zip)
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise InputError(path, f"not a navgpt2 training state ({type(e).__name__}: {first[:200]}); "
+                         "delete it and the run's last.safetensors to start over") from None  # fmt: skip
+    missing = [k for k in TRAINING_STATE_KEYS if not isinstance(state, dict) or k not in state]
+    if missing:
+        raise InputError(path, f"training state is missing {', '.join(missing)}")
+    return state
 
 
 __all__ = ["CheckpointMeta", "check_store", "load_policy", "read_weights", "save_checkpoint"]

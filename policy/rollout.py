@@ -215,6 +215,17 @@ class DecisionLog:
     def __len__(self) -> int:
         return len(self.labels)
 
+    def subset(self, lo: int, hi: int) -> DecisionLog:
+        """The decisions of episodes lo..hi-1, renumbered (episode e -> e - lo), for a chunked loss pass."""
+        keep = [s for s, e in enumerate(self.episode) if lo <= e < hi]
+        new = {s: i for i, s in enumerate(keep)}
+        out = DecisionLog()
+        for name in ("cand_rows", "cand_loc", "step_ids", "pos", "action_mask", "dists", "labels"):
+            getattr(out, name).extend(getattr(self, name)[s] for s in keep)
+        out.episode = [self.episode[s] - lo for s in keep]
+        out.recipe = [[(j, new[s2], c2, w) for j, s2, c2, w in self.recipe[s]] for s in keep]
+        return out
+
 
 def decisions_loss(model: GASAPolicy, env: NavEnv, episodes: list[Episode], log: DecisionLog, bf16: bool,
                    weights: Tensor | None = None) -> Tensor:  # fmt: skip

@@ -37,6 +37,7 @@ from pipeline.store import LatentStore
 from policy.checkpoint import (
     BEST,
     LAST,
+    OPT,
     check_store,
     load_training_state,
     read_weights,
@@ -48,7 +49,7 @@ from policy.env import NavEnv
 from policy.evaluate_policy import predict, score_predictions
 from policy.metrics import METRIC_KEYS
 from policy.model import GASAPolicy
-from policy.rollout import rollout
+from policy.rollout import decisions_loss, rollout
 from policy.train_config import TrainConfig
 
 log = logging.getLogger(__name__)
@@ -82,6 +83,37 @@ def iteration_loss(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episode],
         bc = rollout(model, env, bc_eps, "teacher", **kw).loss / len(bc_eps)
     dagger = rollout(model, env, dagger_eps, "sample", **kw).loss / len(dagger_eps)
     return cfg.bc_weight * bc + dagger, len(bc_eps) + len(dagger_eps)
+
+
+def iteration_backward(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episode], list[Episode]], cfg: TrainConfig,
+                       chunk_episodes: int = 8) -> tuple[float, int]:  # fmt: skip
+    """`iteration_loss(...).backward()` with bounded memory: collect both rollouts, then run the batched loss
+    pass `chunk_episodes` episodes at a time, calling backward per chunk (gradients add up to the same sum).
+    Returns the loss value and the number of rollout episodes."""
+    bc_eps, dagger_eps = batches
+    kw = {"max_steps": cfg.max_steps, "bf16": cfg.bf16, "with_loss": False}
+    terms = [(bc_eps, rollout(model, env, bc_eps, "teacher", **kw).log, 1.0 if cfg.mode == "bc" else cfg.bc_weight)]
+    if cfg.mode == "bc":
+        n = len(bc_eps)
+    else:
+        if cfg.official_loss:
+            terms = []
+        terms.append((dagger_eps, rollout(model, env, dagger_eps, "sample", **kw).log, 1.0))
+        n = len(bc_eps) + len(dagger_eps)
+    total = 0.0
+    for eps, log, weight in terms:
+        for lo in range(0, len(eps), chunk_episodes):
+            hi = min(lo + chunk_episodes, len(eps))
+            loss = decisions_loss(model, env, eps[lo:hi], log.subset(lo, hi), cfg.bf16) * (weight / len(eps))
+            if loss.requires_grad:
+                loss.backward()
+            total += float(loss.detach())
+    return total, n
+
+
+def apply_gradients(model: GASAPolicy, opt: torch.optim.Optimizer, clip: float) -> None:
+    torch.nn.utils.clip_grad_norm_(model.parameters(), clip, foreach=True)
+    opt.step()
 
 
 def optimizer_step(model: GASAPolicy, opt: torch.optim.Optimizer, loss: torch.Tensor, clip: float) -> None:
@@ -181,22 +213,39 @@ def _progress(enabled: bool, total: int, done: int):
 
 
 def _resume(run_dir: Path, cfg: TrainConfig, latents: LatentStore, model: GASAPolicy, opt: torch.optim.Optimizer) -> dict:
+    """Continue from last.opt.pt (weights, optimizer, RNG, loop); metrics lines after its iteration are dropped."""
     tensors, meta = read_weights(run_dir / LAST)
     check_store(run_dir / LAST, meta, latents)
     if meta.train.replace(iterations=cfg.iterations) != cfg:
         diff = sorted(k for k, v in cfg.to_dict().items() if meta.train.to_dict()[k] != v and k != "iterations")
         raise InputError(run_dir / LAST, f"was trained with other settings ({', '.join(diff)}); resume with the same config (only iterations may grow)", field="train_config")
     state = load_training_state(run_dir)
-    if state["iteration"] != meta.iteration:
-        raise InputError(run_dir, f"last.safetensors (iteration {meta.iteration}) and its optimizer state (iteration {state['iteration']}) disagree")
-    model.load_state_dict(tensors)
-    opt.load_state_dict(state["optimizer"])
-    torch.set_rng_state(state["torch_rng"])
+    it = state["iteration"]
+    if "model" not in state and it != meta.iteration:  # a training state written before it carried the weights
+        raise InputError(run_dir, f"last.safetensors (iteration {meta.iteration}) and its optimizer state (iteration {it}) disagree")
+    try:
+        model.load_state_dict(state.get("model", tensors))
+        opt.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+    except (RuntimeError, ValueError, KeyError, TypeError) as e:
+        raise InputError(run_dir / OPT, f"does not fit this policy ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
     metrics = run_dir / METRICS_FILE
     if metrics.exists():
-        keep = [ln for ln in metrics.read_text().splitlines() if ln.strip() and json.loads(ln)["iteration"] <= meta.iteration]
+        keep = [ln for ln in metrics.read_text().splitlines() if ln.strip() and json.loads(ln)["iteration"] <= it]
         atomic_write_bytes(metrics, "".join(ln + "\n" for ln in keep).encode())
-    return {**state["loop"], "iteration": meta.iteration}
+    return {**state["loop"], "iteration": it}
+
+
+def _new_run_dir(out: Path, latents: LatentStore) -> None:
+    """Create `out` for a fresh run; refuse one inside the store (the store's files must never change)."""
+    o, s = out.resolve(), latents.path.resolve()
+    if o == s or s in o.parents:
+        raise InputError(out, f"is inside the latent store {latents.path}; choose a run directory outside it")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / METRICS_FILE).write_text("")
+    except OSError as e:
+        raise InputError(out, f"cannot write the run directory ({e.strerror or e})") from None
 
 
 def train_policy(cfg: TrainConfig, store: Path, data_dir: Path, out: Path, resume: bool = False, progress: bool = True) -> TrainSummary:
@@ -213,13 +262,14 @@ def train_policy(cfg: TrainConfig, store: Path, data_dir: Path, out: Path, resum
     torch.manual_seed(cfg.seed)
     model = GASAPolicy(cfg.policy, latents.d_model).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
-    if resume and (out / LAST).exists():
+    if resume and (out / OPT).exists():
         loop = _resume(out, cfg, latents, model, opt)
-    else:
-        if (out / LAST).exists():
+        for stale in out.glob(".*.tmp"):  # temp files of `atomic_write_bytes` in a process that was killed
+            stale.unlink(missing_ok=True)
+    else:  # with resume=True and no training state yet (killed before the first checkpoint): start over
+        if not resume and ((out / LAST).exists() or (out / OPT).exists()):
             raise InputError(out, "already holds a training run; pass resume=True to continue it or choose a new directory")
-        out.mkdir(parents=True, exist_ok=True)
-        (out / METRICS_FILE).write_text("")
+        _new_run_dir(out, latents)
         loop = {"iteration": 0, "best": -math.inf, "best_iteration": 0, "best_metrics": {}, "loss_sum": 0.0, "loss_n": 0}
     write_config(out, cfg, latents)
     start, episodes, train_s = loop["iteration"], 0, 0.0
@@ -234,10 +284,10 @@ def train_policy(cfg: TrainConfig, store: Path, data_dir: Path, out: Path, resum
                     continue
                 ks = [(it - 1) * rollouts + r for r in range(rollouts)]
                 bs = [[pool[i] for i in batch_at(len(pool), cfg.batch_size, k, cfg.seed, stream)] for k in ks]
-                loss, n = iteration_loss(model, env, (bs[0], bs[-1]), cfg)
-                optimizer_step(model, opt, loss, cfg.grad_clip)
+                opt.zero_grad(set_to_none=True)
+                last_loss, n = iteration_backward(model, env, (bs[0], bs[-1]), cfg)
+                apply_gradients(model, opt, cfg.grad_clip)
                 episodes += n
-                last_loss = float(loss.detach())
                 loop["loss_sum"] += last_loss
                 loop["loss_n"] += 1
             train_s += time.perf_counter() - t0
@@ -250,10 +300,11 @@ def train_policy(cfg: TrainConfig, store: Path, data_dir: Path, out: Path, resum
                 if score > loop["best"]:
                     loop.update(best=score, best_iteration=it, best_metrics=final_metrics)
                     save_weights(out / BEST, model, cfg, latents, it)
-                save_checkpoint(out, model, opt, cfg, latents, it, {k: v for k, v in loop.items() if k != "iteration"})
                 line = json.dumps({"iteration": it, "loss": mean_loss, "splits": final_metrics}) + "\n"
                 atomic_write_bytes(out / METRICS_FILE, (out / METRICS_FILE).read_bytes() + line.encode())
                 _write_curve(out)
+                # last: a kill before this leaves the previous training state, and resume drops the line above
+                save_checkpoint(out, model, opt, cfg, latents, it, {k: v for k, v in loop.items() if k != "iteration"})
                 log.info("iteration %d: loss %.3f, %s %s %.2f", it, mean_loss, cfg.best_split, cfg.best_metric, score)
     done = cfg.iterations - start
     return TrainSummary(

@@ -93,6 +93,8 @@ class TrainConfig:
             return cls(**data)
         except TypeError as e:
             raise InputError(source, str(e)) from None
+        except InputError as e:  # __post_init__ names "train config"; name the file it came from instead
+            raise InputError(source, e.what, record=e.record, field=e.field) from None
 
     @classmethod
     def from_json(cls, path: str | Path, **overrides: Any) -> TrainConfig:

@@ -114,3 +114,25 @@ def test_augmentation_file_is_mixed_in(grid_dir, tmp_path):
     with pytest.raises(InputError, match="no instruction latents"):
         bare = write_random_store(tmp_path / "s3", grid_dir, SPLITS, d_model=16)
         train_policy(cfg, bare, grid_dir, tmp_path / "run2", progress=False)
+
+
+@pytest.mark.parametrize("mode", ["bc+dagger", "bc", "official"])
+def test_chunked_backward_gives_the_gradients_of_the_whole_loss(grid_dir, store, mode):
+    from policy.train import iteration_backward
+
+    data, latents = DataDir(grid_dir), LatentStore(store)
+    env = NavEnv(data, latents)
+    torch.manual_seed(0)
+    model = GASAPolicy(PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2, dropout=0.0), 16).train()
+    cfg = TrainConfig(policy=model.cfg, bf16=False, mode="bc" if mode == "bc" else "bc+dagger", official_loss=mode == "official")
+    batches = (data.episodes("train")[:5], data.episodes("train")[5:10])
+    torch.manual_seed(7)
+    whole, _ = iteration_loss(model, env, batches, cfg)
+    whole.backward()
+    want = [p.grad.clone() for p in model.parameters()]
+    model.zero_grad(set_to_none=True)
+    torch.manual_seed(7)
+    value, _ = iteration_backward(model, env, batches, cfg, chunk_episodes=2)
+    assert value == pytest.approx(whole.item(), rel=1e-5)
+    for p, g in zip(model.parameters(), want, strict=True):
+        torch.testing.assert_close(p.grad, g, rtol=1e-4, atol=1e-6)
