@@ -46,13 +46,11 @@ class CheckpointMeta:
 
 
 def _metadata(cfg: TrainConfig, store: LatentStore, iteration: int) -> dict[str, str]:
-    return {
-        "format": FORMAT,
-        "train_config": json.dumps(cfg.to_dict()),
-        "store_identity": store.identity,
-        "d_model": str(store.d_model),
-        "iteration": str(iteration),
-    }
+    """One metadata key holding sorted JSON: safetensors writes several keys in a random order, which would make
+    equal checkpoints differ in bytes."""
+    meta = {"format": FORMAT, "train_config": cfg.to_dict(), "store_identity": store.identity,
+            "d_model": store.d_model, "iteration": iteration}  # fmt: skip
+    return {"navgpt2": json.dumps(meta, sort_keys=True)}
 
 
 def save_weights(path: Path, model: GASAPolicy, cfg: TrainConfig, store: LatentStore, iteration: int) -> None:
@@ -94,13 +92,13 @@ def read_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], CheckpointM
     try:
         tensors = st_load(raw)
         header_len = int.from_bytes(raw[:8], "little")
-        meta = json.loads(raw[8 : 8 + header_len]).get("__metadata__") or {}
-    except (SafetensorError, ValueError) as e:
+        meta = json.loads((json.loads(raw[8 : 8 + header_len]).get("__metadata__") or {}).get("navgpt2", "{}"))
+    except (SafetensorError, ValueError, AttributeError) as e:
         raise InputError(path, f"not a safetensors checkpoint ({e})") from None
     if meta.get("format") != FORMAT:
         raise InputError(path, f"expected a {FORMAT} checkpoint, got {meta.get('format')!r}", field="format")
     try:
-        cfg = TrainConfig.from_dict(json.loads(meta["train_config"]), str(path))
+        cfg = TrainConfig.from_dict(meta["train_config"], str(path))
         info = CheckpointMeta(cfg, meta["store_identity"], int(meta["d_model"]), int(meta["iteration"]))
     except (KeyError, ValueError) as e:
         raise InputError(path, f"checkpoint metadata is incomplete ({e})", field="__metadata__") from None

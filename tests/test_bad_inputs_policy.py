@@ -321,7 +321,9 @@ def _(root, request):
 def _(root, request):
     from safetensors.torch import save_file
 
-    c = _eval(root, "plain.safetensors", "expected a navgpt2-policy/1 checkpoint", checkpoint="plain.safetensors")
+    c = _eval(
+        root, "plain.safetensors", "expected a navgpt2-policy/1 checkpoint", checkpoint="plain.safetensors"
+    )
     save_file({"w": torch.zeros(2)}, root / "run" / "plain.safetensors")
     return c
 
@@ -333,7 +335,9 @@ def _(root, request):
 
 @case("eval_checkpoint_other_store")
 def _(root, request):
-    c = _eval(root, "best.safetensors", "field 'store_identity'.*trained on a store with identity", store="other")
+    c = _eval(
+        root, "best.safetensors", "field 'store_identity'.*trained on a store with identity", store="other"
+    )
     write_random_store(root / "other", root / "data", SPLITS, d_model=16, seed=1)
     return c
 
@@ -365,6 +369,7 @@ def _(root, request):
 # ---------------------------------------------------------------- extract into an unwritable place
 # (an OSError from zarr: cli.py `_cli` turns it into one line)
 
+
 def _extract(root: Path, request, store: Path) -> Case:
     bb = request.getfixturevalue("tiny_backbone")
     write_feature_world(root)
@@ -390,7 +395,11 @@ def _(root, request):
 
 
 @pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=XFAIL[n])) if n in XFAIL else n for n in CASES]
+    "name",
+    [
+        pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=XFAIL[n])) if n in XFAIL else n
+        for n in CASES
+    ],
 )
 def test_bad_policy_input_is_one_line_exit_2(name, tmp_path, request):
     root = tmp_path / "case"
