@@ -33,7 +33,7 @@ def main() -> None:
     from policy.env import NavEnv
     from policy.evaluate_policy import predict
     from policy.model import GASAPolicy, PolicyConfig
-    from policy.train import batch_at, iteration_loss, optimizer_step
+    from policy.train import apply_gradients, batch_at, iteration_backward
     from policy.train_config import TrainConfig
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -47,10 +47,11 @@ def main() -> None:
     p.add_argument("--fp32", action="store_true", help="no bf16 autocast")
     p.add_argument("--hidden", type=int, default=768, help="policy width (768 = official)")
     p.add_argument("--model", action="store_true", help="also run bench_model at the official shapes")
+    p.add_argument("--splits", default="train,val_unseen", help="splits of the synthetic store (train is needed to train)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
 
-    splits = ["train", "val_unseen"]
+    splits = args.splits.split(",")
     store = args.store or args.work / f"synthetic_{args.data_dir.name}_{args.width}"
     if args.store is None and not store.exists():
         t0 = time.perf_counter()
@@ -68,25 +69,31 @@ def main() -> None:
     results: dict[str, object] = {"store": str(store), "width": latents.d_model, "batch": args.batch,
                                   "bf16": cfg.bf16, "threads": torch.get_num_threads()}  # fmt: skip
     times, episodes = [], 0
-    for k in range(args.iterations + 1):
+    for k in range(args.iterations + 1 if args.iterations else 0):
         bs = [[train_eps[i] for i in batch_at(len(train_eps), args.batch, 2 * k + r, 0, 0)] for r in (0, 1)]
         t0 = time.perf_counter()
-        loss, n = iteration_loss(model, env, (bs[0], bs[1]), cfg)
-        optimizer_step(model, opt, loss, cfg.grad_clip)
+        opt.zero_grad(set_to_none=True)
+        _, n = iteration_backward(model, env, (bs[0], bs[1]), cfg)  # the production path (policy/train.py)
+        apply_gradients(model, opt, cfg.grad_clip)
         if k:  # the first iteration warms the store cache and the GEMM primitive caches
             times.append(time.perf_counter() - t0)
             episodes += n
     train_s = sum(times)
-    results["train_episodes_per_s"] = episodes / train_s
-    results["train_ms_per_iteration"] = 1e3 * train_s / len(times)
+    results["train_episodes_per_s"] = episodes / train_s if train_s else float("nan")
+    results["train_ms_per_iteration"] = 1e3 * train_s / len(times) if times else float("nan")
     eval_eps = data.episodes("val_unseen")[: args.eval_episodes]
     t0 = time.perf_counter()
     predict(model, env, eval_eps, batch_size=args.batch, bf16=cfg.bf16)
     results["eval_episodes_per_s"] = len(eval_eps) / (time.perf_counter() - t0)
+    results["eval_seconds"] = time.perf_counter() - t0
+    import resource
+
+    results["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
     print(
         f"train: {results['train_episodes_per_s']:.1f} episodes/s ({results['train_ms_per_iteration']:.0f} ms per "
         f"iteration of 2 x {args.batch} episodes); eval: {results['eval_episodes_per_s']:.1f} episodes/s "
-        f"(width {latents.d_model}, {'bf16' if cfg.bf16 else 'fp32'}, {torch.get_num_threads()} threads)"
+        f"(width {latents.d_model}, {'bf16' if cfg.bf16 else 'fp32'}, {torch.get_num_threads()} threads); "
+        f"{len(eval_eps)} eval episodes in {results['eval_seconds']:.1f} s; peak RSS {results['peak_rss_gb']:.2f} GB"
     )
     if args.model:
         import bench_model
