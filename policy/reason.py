@@ -118,6 +118,7 @@ def run_reason(cfg: ReasonConfig, instr_ids: list[str] | None = None, split: str
                echo=print) -> ReasonReport:  # fmt: skip
     from pipeline import vlm as vlm_mod
     from pipeline.extract_units import make_source
+    from pipeline.prompts import direction_word
     from pipeline.reasoner import GenerationConfig, agreement, commitment, reason_step
 
     store, data = LatentStore(cfg.store), DataDir(cfg.data_dir)
@@ -150,17 +151,18 @@ def run_reason(cfg: ReasonConfig, instr_ids: list[str] | None = None, split: str
         chosen = res.log.chosen[s]
         idx = _candidate_of(env, res.states[res.log.episode[s]], vp, chosen, cands)
         com = commitment(out.text, len(cands))
-        words = [c for c in out.rel_degrees]
-        from pipeline.prompts import direction_word
-
+        if chosen is not None and idx is None:  # a far ghost node whose first hop is not a candidate here
+            agree = "no commitment" if com.kind == "none" else "disagree"
+        else:
+            agree = agreement(com, idx, out.rel_degrees)
         rec = StepRecord(
             instr_id=ep.instr_id, step=t, viewpoint=vp,
             candidates=[{"index": i, "viewpoint": c.viewpoint, "degrees": d, "direction": direction_word(d), "view_index": c.view_index}
-                        for i, (c, d) in enumerate(zip(cands, words, strict=True))],
+                        for i, (c, d) in enumerate(zip(cands, out.rel_degrees, strict=True))],
             reasoning=out.text,
             commitment={"candidate": f"candidate {com.candidate}", "direction": f"direction {com.direction}"}.get(com.kind, com.kind),
             action="stop" if chosen is None else (f"candidate {idx}" if idx is not None else f"ghost {chosen[:8]}"),
-            agreement=agreement(com, idx, out.rel_degrees) if (chosen is None or idx is not None) else "disagree" if com.kind != "none" else "no commitment",
+            agreement=agree,
         )  # fmt: skip
         steps.append(rec)
         echo(rec.block())
