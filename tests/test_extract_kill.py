@@ -59,11 +59,16 @@ elif mode == "flag_write":  # a chunk written, its done flag not yet
         return real_set(self, key, value)
     Array.__setitem__ = setitem
 elif mode == "timer":  # at a fixed time into the first unit: anywhere inside the forward passes or the write
-    real = eu.run_unit
+    import time
+    real, real_finalize = eu.run_unit, ex._finalize
     def run_unit(unit, ctx):
         threading.Timer(float(arg), die).start()
         return real(unit, ctx)
+    def finalize(*a, **k):  # a fast machine may finish every unit first: the kill must still land before finalize
+        time.sleep(60)
+        return real_finalize(*a, **k)
     eu.run_unit = run_unit
+    ex._finalize = finalize
 elif mode == "attrs_put":  # finalize: root attributes replaced (one write), _pending.json still there
     from zarr.core.attributes import Attributes
     real_put = Attributes.put
