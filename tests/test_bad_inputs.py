@@ -33,18 +33,30 @@ class Case(NamedTuple):
     store: Path | None = None  # a pending store the failed extraction may leave, which readers must refuse
 
 
-CASES: dict[str, Callable[[Path, Path], Case]] = {}
-XFAIL: dict[str, str] = {}
+class Registry:
+    """Named bad-input cases (shared with test_bad_inputs_policy.py); `params()` feeds pytest.mark.parametrize,
+    with a strict xfail where a case declares one."""
+
+    def __init__(self) -> None:
+        self.cases: dict[str, Callable[..., Case]] = {}
+        self.xfail: dict[str, str] = {}
+
+    def case(self, name: str, xfail: str | None = None):
+        def register(fn):
+            self.cases[name] = fn
+            if xfail:
+                self.xfail[name] = xfail
+            return fn
+
+        return register
+
+    def params(self) -> list:
+        return [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=self.xfail[n])) if n in self.xfail else n
+                for n in self.cases]  # fmt: skip
 
 
-def case(name: str, xfail: str | None = None):
-    def register(fn):
-        CASES[name] = fn
-        if xfail:
-            XFAIL[name] = xfail
-        return fn
-
-    return register
+CASES = Registry()
+case = CASES.case
 
 
 # ---------------------------------------------------------------- worlds
@@ -83,13 +95,25 @@ def _conn(data: Path) -> Path:
 
 def _candidates(root: Path, data: Path, bad: str, keyword: str, scan: str = "line") -> Case:
     out = root / "out" / "cands.json"
-    return Case(["candidates", "--data-dir", str(data), "--scan", scan, "--output", str(out)], bad, keyword, out)
+    return Case(
+        ["candidates", "--data-dir", str(data), "--scan", scan, "--output", str(out)], bad, keyword, out
+    )
 
 
 def _evaluate(root: Path, data: Path, bad: str, keyword: str, preds=GT, split: str = "val") -> Case:
     p = preds if isinstance(preds, Path) else _dump(root / "preds.json", preds)
     out = root / "out" / "metrics.json"
-    args = ["evaluate", "--predictions", str(p), "--split", split, "--data-dir", str(data), "--output", str(out)]
+    args = [
+        "evaluate",
+        "--predictions",
+        str(p),
+        "--split",
+        split,
+        "--data-dir",
+        str(data),
+        "--output",
+        str(out),
+    ]
     return Case(args, bad, keyword, out)
 
 
@@ -165,7 +189,9 @@ def _(root, bb):
 
 @case("conn_pose_wrong_length")
 def _(root, bb):
-    return _edit_conn(root, lambda rows: rows[0].update(pose=rows[0]["pose"][:12]), "pose.*expected 16 numbers")
+    return _edit_conn(
+        root, lambda rows: rows[0].update(pose=rows[0]["pose"][:12]), "pose.*expected 16 numbers"
+    )
 
 
 @case("conn_pose_nan")
@@ -235,7 +261,9 @@ def _(root, bb):
 
 @case("ann_empty_instruction")
 def _(root, bb):
-    return _edit_ann(root, lambda eps: eps[0]["instructions"].__setitem__(1, "   "), "instructions\\[1\\].*empty")
+    return _edit_ann(
+        root, lambda eps: eps[0]["instructions"].__setitem__(1, "   "), "instructions\\[1\\].*empty"
+    )
 
 
 @case("ann_empty_instruction_list")
@@ -250,7 +278,9 @@ def _(root, bb):
 
 @case("ann_viewpoint_not_in_graph")
 def _(root, bb):
-    return _edit_ann(root, lambda eps: eps[0]["path"].__setitem__(2, "zz"), "viewpoint zz is not in scan line")
+    return _edit_ann(
+        root, lambda eps: eps[0]["path"].__setitem__(2, "zz"), "viewpoint zz is not in scan line"
+    )
 
 
 @case("ann_excluded_viewpoint")
@@ -324,7 +354,9 @@ def _(root, bb):
 
 @case("pred_non_adjacent_move")
 def _(root, bb):
-    return _preds(root, [GT[0], {"instr_id": "7_1", "trajectory": ["a", "c"]}, GT[2]], "a -> c is not an edge")
+    return _preds(
+        root, [GT[0], {"instr_id": "7_1", "trajectory": ["a", "c"]}, GT[2]], "a -> c is not an edge"
+    )
 
 
 @case("pred_viewpoint_not_in_scan")
@@ -542,7 +574,14 @@ def _(root, bb):
     write_feature_world(root)
     bad = np.zeros((36, 257, 96), np.float16)
     path = _lmdb(root, {"data": bad.tobytes(), "type": "float16", "shape": [36, 257, 95]})
-    return _extract(root, bb, "feats.lmdb", "zig_v0.*shape.*holds 888192 float16 numbers", images=str(path), pending_ok=True)
+    return _extract(
+        root,
+        bb,
+        "feats.lmdb",
+        "zig_v0.*shape.*holds 888192 float16 numbers",
+        images=str(path),
+        pending_ok=True,
+    )
 
 
 @case("lmdb_value_wrong_view_count")
@@ -573,13 +612,11 @@ def _snapshot(root: Path, skip: Path | None) -> dict[str, tuple[bytes, int]]:
     return out
 
 
-@pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=XFAIL[n])) if n in XFAIL else n for n in CASES]
-)
+@pytest.mark.parametrize("name", CASES.params())
 def test_bad_input_is_one_line_exit_2(name, tmp_path, tiny_backbone):
     root = tmp_path / "case"
     root.mkdir()
-    c = CASES[name](root, tiny_backbone)
+    c = CASES.cases[name](root, tiny_backbone)
     before = _snapshot(root, c.store)
     r = CliRunner().invoke(app, c.args)
     everything = r.stdout + r.stderr
@@ -605,7 +642,9 @@ def test_scans_txt_lists_a_scan_without_file(tmp_path):
 
     data = _line(tmp_path)
     (data / "connectivity" / "scans.txt").write_text("line\nghost\n")
-    with pytest.raises(InputError, match=r"scans.txt: record line 2: scan ghost has no file ghost_connectivity.json"):
+    with pytest.raises(
+        InputError, match=r"scans.txt: record line 2: scan ghost has no file ghost_connectivity.json"
+    ):
         DataDir(data).scans()
 
 

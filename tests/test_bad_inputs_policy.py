@@ -14,13 +14,12 @@ import pathlib
 import re
 import shutil
 import tempfile
-from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 import torch
 from conftest import write_feature_world, write_grid_dir
-from test_bad_inputs import Case, _snapshot
+from test_bad_inputs import Case, Registry, _snapshot
 from typer.testing import CliRunner
 
 from cli import app
@@ -31,18 +30,8 @@ TINY_POLICY = {"hidden": 32, "heads": 2, "ffn": 64, "pano_layers": 1, "graph_lay
 TINY = {"iterations": 2, "batch_size": 2, "lr": 1e-3, "eval_every": 2, "eval_limit": 2, "eval_batch_size": 4,
         "policy": TINY_POLICY}  # fmt: skip
 
-CASES: dict[str, Callable[[Path, pytest.FixtureRequest], Case]] = {}
-XFAIL: dict[str, str] = {}
-
-
-def case(name: str, xfail: str | None = None):
-    def register(fn):
-        CASES[name] = fn
-        if xfail:
-            XFAIL[name] = xfail
-        return fn
-
-    return register
+CASES = Registry()
+case = CASES.case
 
 
 # ---------------------------------------------------------------- the shared run
@@ -394,17 +383,11 @@ def _(root, request):
 # ---------------------------------------------------------------- the run
 
 
-@pytest.mark.parametrize(
-    "name",
-    [
-        pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=XFAIL[n])) if n in XFAIL else n
-        for n in CASES
-    ],
-)
+@pytest.mark.parametrize("name", CASES.params())
 def test_bad_policy_input_is_one_line_exit_2(name, tmp_path, request):
     root = tmp_path / "case"
     root.mkdir()
-    c = CASES[name](root, request)
+    c = CASES.cases[name](root, request)
     before = _snapshot(root, None)
     try:
         r = CliRunner().invoke(app, c.args)
