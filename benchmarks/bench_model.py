@@ -186,7 +186,13 @@ def main() -> None:
     parser.add_argument("--attention", nargs="+", default=["math"], choices=["math", "sdpa"])
     parser.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     args = parser.parse_args()
+    results = run(args.attention, args.repeats, args.steps)
+    if args.json is not None:
+        args.json.write_text(json.dumps(results, indent=2))
 
+
+def run(attentions: list[str], repeats: int, steps: int) -> dict[str, object]:
+    """Measure and print every figure of the module docstring; returns them (also used by bench_policy --model)."""
     cfg = PolicyConfig()
     flops = policy_flops(cfg, D_LLM, B, C, L, N)
     peaks = {"fp32": gemm_gflops(torch.float32), "bf16": gemm_gflops(torch.bfloat16)}
@@ -206,12 +212,12 @@ def main() -> None:
         "shapes": [B, C, L, N, D_LLM],
     }
     fwd_flops = flops.instruction + flops.per_step
-    for attention in args.attention:
+    for attention in attentions:
         for dtype in ("fp32", "bf16"):
-            r = bench_config(attention, dtype, args.repeats, args.steps)
+            r = bench_config(attention, dtype, repeats, steps)
             fwd_gflops = fwd_flops / r["forward_ms"] / 1e6
             train_gflops = 3 * fwd_flops / (r["forward_ms"] + r["backward_ms"]) / 1e6
-            official_episode = args.steps * (OFFICIAL_MS[dtype] - OFFICIAL_OPT_MS) + OFFICIAL_OPT_MS
+            official_episode = steps * (OFFICIAL_MS[dtype] - OFFICIAL_OPT_MS) + OFFICIAL_OPT_MS
             r |= {
                 "forward_gflops_per_s": fwd_gflops,
                 "train_gflops_per_s_3x": train_gflops,
@@ -229,7 +235,7 @@ def main() -> None:
                 f"{OFFICIAL_MS[dtype]:.0f} ms -> x{r['speedup_step_vs_official']:.2f}"
             )
             print(
-                f"  episode ({args.steps} decisions, 1 backward, 1 AdamW) {r['episode_ms']:.1f} ms = "
+                f"  episode ({steps} decisions, 1 backward, 1 AdamW) {r['episode_ms']:.1f} ms = "
                 f"{r['episodes_per_s']:.1f} episodes/s; official est. {official_episode:.0f} ms -> "
                 f"x{r['speedup_episode_vs_official_est']:.2f}"
             )
@@ -248,8 +254,7 @@ def main() -> None:
                 f"{fwd_gflops / peaks['bf16']:.0%} of bf16 peak; training (3x forward FLOPs) "
                 f"{train_gflops:.0f} GFLOP/s = {train_gflops / peaks['bf16']:.0%} of bf16 peak"
             )
-    if args.json is not None:
-        args.json.write_text(json.dumps(results, indent=2))
+    return results
 
 
 if __name__ == "__main__":

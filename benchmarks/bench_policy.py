@@ -95,23 +95,10 @@ def main() -> None:
         f"(width {latents.d_model}, {'bf16' if cfg.bf16 else 'fp32'}, {torch.get_num_threads()} threads); "
         f"{len(eval_eps)} eval episodes in {results['eval_seconds']:.1f} s; peak RSS {results['peak_rss_gb']:.2f} GB"
     )
-    if args.model:
+    if args.model:  # the policy alone at the official shapes (all of bench_model's figures, printed there)
         import bench_model
 
-        peaks = {"fp32": bench_model.gemm_gflops(torch.float32), "bf16": bench_model.gemm_gflops(torch.bfloat16)}
-        results["gemm_peaks_gflops"] = peaks
-        for dtype in ("fp32", "bf16"):
-            r = bench_model.bench_config("math", dtype, repeats=5, steps=6)
-            flops = bench_model.policy_flops(PolicyConfig(), bench_model.D_LLM, bench_model.B, bench_model.C, bench_model.L, bench_model.N)
-            fwd = (flops.instruction + flops.per_step) / r["forward_ms"] / 1e6
-            r["forward_gflops_per_s"] = fwd
-            r["speedup_step_vs_official"] = bench_model.OFFICIAL_MS[dtype] / r["step_ms"]
-            results[f"model_{dtype}"] = r
-            print(
-                f"model {dtype}: train step {r['step_ms']:.0f} ms (official {bench_model.OFFICIAL_MS[dtype]:.0f} ms, "
-                f"x{r['speedup_step_vs_official']:.2f}); forward {fwd:.0f} GFLOP/s = {fwd / peaks[dtype]:.0%} of "
-                f"{dtype} GEMM peak ({peaks[dtype]:.0f})"
-            )
+        results["model"] = bench_model.run(["math"], repeats=5, steps=6)
     if args.json is not None:
         args.json.write_text(json.dumps(results, indent=2))
 
