@@ -21,6 +21,7 @@ DEMO_DIR = Path("demo")
 STORE = Path("runs/demo/latents.zarr")
 RUN = Path("runs/demo/policy")
 DEMO_PRESET = Path(__file__).resolve().parent / "manifests" / "train_demo.json"
+TUNE_PRESET = Path(__file__).resolve().parent / "manifests" / "tune_demo.json"
 
 DataDirOpt = Annotated[
     Path, typer.Option("--data-dir", help="R2R-layout data dir (connectivity/, annotations/)")
@@ -106,7 +107,9 @@ def extract(
     split: Annotated[str, typer.Option(help="annotation split to extract (accumulates into --store)")],
     data_dir: DataDirOpt = DEMO_DIR,
     store: StoreOpt = STORE,
-    backbone: Annotated[str, typer.Option(help="preset in manifests/backbones.json")] = "tiny",
+    backbone: Annotated[
+        str, typer.Option(help="preset in manifests/backbones.json, or a backbone dir (e.g. from tune-qformer)")
+    ] = "tiny",
     backbone_path: Annotated[
         Path | None, typer.Option(help="local HF dir of the backbone (else HF cache)")
     ] = None,
@@ -222,7 +225,7 @@ def reason(
     checkpoint: Annotated[Path, typer.Option(help="policy checkpoint")] = RUN / "best.safetensors",
     store: StoreOpt = STORE,
     data_dir: DataDirOpt = DEMO_DIR,
-    backbone: Annotated[str | None, typer.Option(help="VLM preset (default: the store's)")] = None,
+    backbone: Annotated[str | None, typer.Option(help="VLM preset or backbone dir (default: the store's)")] = None,
     backbone_path: Annotated[Path | None, typer.Option(help="local HF dir of the backbone")] = None,
     images: Annotated[str, typer.Option(help="'demo', a view-image dir, or ViT features .h5/.lmdb")] = "demo",
     num_beams: Annotated[int, typer.Option(help="beam width (official 5)")] = 5,
@@ -240,6 +243,53 @@ def reason(
     cfg = ReasonConfig(checkpoint, store, data_dir, backbone, backbone_path, images, num_beams, repetition_penalty,
                        max_new_tokens, length_penalty, out)  # fmt: skip
     typer.echo(run_reason(cfg, instr_ids=episode, split=split, limit=limit, echo=typer.echo).summary())
+
+
+@app.command("pretrain-tiny")
+@_cli
+def pretrain_tiny(
+    data_dir: DataDirOpt = DEMO_DIR,
+    out: Annotated[Path, typer.Option(help="backbone dir to write (the shipped one: pipeline/weights/tiny)")] = Path(
+        "pipeline/weights/tiny"
+    ),
+    steps: Annotated[int, typer.Option(help="optimizer steps")] = 800,
+    seed: Annotated[int, typer.Option(help="sample order seed")] = 0,
+) -> None:
+    """Pre-train the tiny InstructBLIP (all of it) on the demo world's training houses: the demo's stand-in for the
+    public checkpoint, shipped as the `tiny` preset."""
+    from pipeline.tiny_pretrain import PretrainConfig, pretrain_tiny
+
+    if steps < 1:
+        raise InputError("--steps", f"expected >= 1, got {steps}")
+    pretrain_tiny(PretrainConfig(steps=steps, seed=seed), data_dir, out, echo=typer.echo)
+
+
+@app.command("tune-qformer")
+@_cli
+def tune_qformer(
+    out: Annotated[Path, typer.Option(help="stage-1 backbone dir to write")],
+    data_dir: DataDirOpt = DEMO_DIR,
+    backbone: Annotated[str, typer.Option(help="base backbone: preset or dir")] = "tiny",
+    backbone_path: Annotated[Path | None, typer.Option(help="local HF dir of the base backbone")] = None,
+    images: Annotated[str, typer.Option(help="'demo', a view-image dir, or ViT features .h5/.lmdb")] = "demo",
+    preset: Annotated[
+        Path, typer.Option(help="Stage1Config JSON (manifests/tune_official.json: the paper's)")
+    ] = TUNE_PRESET,
+    epochs: Annotated[int | None, typer.Option(help="override: epochs")] = None,
+    lr: Annotated[float | None, typer.Option(help="override: peak learning rate")] = None,
+    batch_size: Annotated[int | None, typer.Option(help="override: effective batch")] = None,
+    val_limit: Annotated[int | None, typer.Option(help="override: validation records (0 = all)")] = None,
+    seed: Annotated[int | None, typer.Option(help="override: seed")] = None,
+) -> None:
+    """Stage 1: tune the Q-former (ViT and LLM frozen) with the LLM's loss on NavGPT-Instruct reasoning; write a
+    backbone dir that extract/reason accept as --backbone."""
+    from pipeline.stage1 import Stage1Config, tune_qformer
+
+    cfg = Stage1Config.from_json(preset, epochs=epochs, lr=lr, batch_size=batch_size, val_limit=val_limit, seed=seed)
+    if batch_size is not None and batch_size < cfg.micro_batch:
+        cfg = Stage1Config.from_json(preset, epochs=epochs, lr=lr, batch_size=batch_size, micro_batch=batch_size,
+                                     val_limit=val_limit, seed=seed)  # fmt: skip
+    tune_qformer(cfg, data_dir, backbone, out, images=images, backbone_path=backbone_path, echo=typer.echo)
 
 
 @app.command()

@@ -36,10 +36,31 @@ def code_version() -> str:
     return f"{CODE_VERSION}+{rev}" if rev else CODE_VERSION
 
 
+STAGE1_FILE = "navgpt2_stage1.json"  # a `navgpt2 tune-qformer` dir: base backbone reference + tuned Q-former
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def stage1_base(backbone_dir: str | Path) -> Path | None:
+    """The base backbone dir a stage-1 dir refers to (relative references are to the repository), else None."""
+    meta_path = Path(backbone_dir) / STAGE1_FILE
+    if not meta_path.is_file():
+        return None
+    from pipeline.jsonio import read_json
+
+    meta = read_json(meta_path)
+    ref = meta.get("base", {}).get("path") if isinstance(meta, dict) and isinstance(meta.get("base"), dict) else None
+    if not isinstance(ref, str):
+        raise InputError(meta_path, "expected the base backbone's directory", field="base.path")
+    return Path(ref) if Path(ref).is_absolute() else REPO_ROOT / ref
+
+
 def backbone_fingerprint(backbone_dir: str | Path, name: str) -> dict[str, Any]:
-    """Name, family, widths and hashes of a saved HF InstructBLIP directory, read without loading the model."""
+    """Name, family, widths and hashes of a saved HF InstructBLIP directory, read without loading the model. A
+    stage-1 dir has its base's config and the hash of the base's weights followed by its own tuned tensors."""
     backbone_dir = Path(backbone_dir)
-    cfg_path = backbone_dir / "config.json"
+    base = stage1_base(backbone_dir)
+    weight_dirs = [backbone_dir] if base is None else [base, backbone_dir]
+    cfg_path = (base or backbone_dir) / "config.json"
     try:
         cfg = json.loads(cfg_path.read_text())
         text = cfg["text_config"]
@@ -47,7 +68,7 @@ def backbone_fingerprint(backbone_dir: str | Path, name: str) -> dict[str, Any]:
         raise InputError(cfg_path, f"not an InstructBLIP config ({type(e).__name__}: {e})") from None
     family = "t5" if text.get("model_type") == "t5" else "llama"
     d_model = int(text["d_model"] if family == "t5" else text["hidden_size"])
-    weights = sorted(backbone_dir.glob("*.safetensors"))
+    weights = [w for d in weight_dirs for w in sorted(d.glob("*.safetensors"))]
     if not weights:
         raise InputError(backbone_dir, "no *.safetensors weight files in the backbone directory")
     h = hashlib.sha256()

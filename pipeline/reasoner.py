@@ -49,15 +49,26 @@ _DIRS = {
 _STOP = re.compile(r"\b(?:stop|arrived|reached the (?:goal|destination)|destination reached)\b", re.IGNORECASE)
 
 
-def commitment(text: str, n_candidates: int) -> Commitment:
+_CAND_AT = re.compile(r"candidate at (-?\d+(?:\.\d+)?) degrees", re.IGNORECASE)
+ANGLE_TOLERANCE_DEG = 15.0  # "the candidate at 40 degrees" names the candidate within this many degrees
+
+
+def commitment(text: str, n_candidates: int, rel_degrees: list[float] | None = None) -> Commitment:
     """The decision a reasoning text commits to, read the way a person grading it would.
 
-    A candidate index wins over a direction word: the first valid `Candidate k` after the last decision verb
-    (choose, go, ...) that is followed by one, else the only index mentioned. Otherwise the first direction word
-    after such a verb, else the only direction mentioned. Otherwise "stop" if the text says it stops or arrived.
+    A candidate wins over a direction word: the first valid `Candidate k` (or, given the candidates' relative
+    headings, `the candidate at D degrees`: the nearest one within 15 deg) after the last decision verb (choose,
+    go, ...) that is followed by one, else the only candidate mentioned. Otherwise the first direction word after
+    such a verb, else the only direction mentioned. Otherwise "stop" if the text says it stops or arrived.
     """
     verbs = [m.end() for m in re.finditer(_DECIDE, text, re.IGNORECASE)]
     cands = [(m.start(), int(m.group(1))) for m in _CAND.finditer(text) if int(m.group(1)) < n_candidates]
+    if rel_degrees:
+        for m in _CAND_AT.finditer(text):
+            gaps = [abs(prompts.wrap_degrees(float(m.group(1)) - d)) for d in rel_degrees]
+            if min(gaps) <= ANGLE_TOLERANCE_DEG:
+                cands.append((m.start(), gaps.index(min(gaps))))
+        cands.sort()
     dirs = sorted((m.start(), d) for d, pat in _DIRS.items() for m in re.finditer(pat, text, re.IGNORECASE))
     for kind, hits in (("candidate", cands), ("direction", dirs)):
         pick = _after_last_verb(verbs, hits)

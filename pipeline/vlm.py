@@ -47,6 +47,7 @@ from transformers import (  # noqa: E402
 
 from pipeline import prompts  # noqa: E402
 from pipeline.errors import InputError  # noqa: E402
+from pipeline.manifest import STAGE1_FILE, stage1_base  # noqa: E402
 
 log = logging.getLogger(__name__)
 transformers.utils.logging.disable_progress_bar()
@@ -54,6 +55,11 @@ transformers.utils.logging.disable_progress_bar()
 PRESETS_PATH = Path(__file__).resolve().parents[1] / "manifests" / "backbones.json"
 TINY_BUILDER_VERSION = 1  # bump when build_tiny_backbone changes what it writes
 QFORMER_SUBFOLDER = "qformer_tokenizer"  # where HF InstructBlipProcessor keeps the Q-former tokenizer
+RANDOM_TINY = "tiny-random"  # the preset whose weights are drawn from a seed (build_tiny_backbone)
+STAGE1_WEIGHTS = "qformer.safetensors"
+# What stage 1 trains (paper Sec. 3.3; official `blip2_t5_instruct_nav.py` freezes the ViT and the LLM): the query
+# tokens, the Q-former (its text embeddings included), `ln_vision` (HF: vision_model.post_layernorm), the projection.
+STAGE1_PREFIXES = ("query_tokens", "qformer.", "vision_model.post_layernorm.", "language_projection.")
 
 
 @dataclass(frozen=True)
@@ -63,18 +69,19 @@ class BackbonePreset:
     d_model: int  # LLM hidden width = latent width
     vision_hidden: int  # ViT width (EVA-CLIP ViT-g: 1408)
     num_query_tokens: int  # Q-former queries = image tokens per view
-    hf_id: str | None = None  # Hugging Face repo id; None for the locally built `tiny`
+    hf_id: str | None = None  # Hugging Face repo id (real presets)
     seed: int = 0  # tiny only: initialisation seed
-    tiny: dict | None = None  # tiny only: layer sizes (manifests/backbones.json)
+    tiny: dict | None = None  # random tiny only: layer sizes (manifests/backbones.json)
+    shipped: str | None = None  # a backbone directory in this repository (the pretrained tiny), repo-relative
 
     def __post_init__(self) -> None:
         if self.family not in ("t5", "llama"):
             raise ValueError(f"preset {self.name}: family must be 't5' or 'llama', got {self.family!r}")
         if min(self.d_model, self.vision_hidden, self.num_query_tokens) < 1:
             raise ValueError(f"preset {self.name}: sizes must be positive")
-        if (self.hf_id is None) == (self.tiny is None):
+        if sum(x is not None for x in (self.hf_id, self.tiny, self.shipped)) != 1:
             raise ValueError(
-                f"preset {self.name}: exactly one of hf_id (real) and tiny (built locally) is set"
+                f"preset {self.name}: exactly one of hf_id (real), tiny (built locally) and shipped (in the repo) is set"
             )
 
 
@@ -104,15 +111,33 @@ def _tiny_spec_hash(preset: BackbonePreset, seed: int, family: str) -> str:
 
 
 def tiny_cache_dir(seed: int = 0) -> Path:
-    """Where `resolve_backbone('tiny')` keeps its build: $NAVGPT2_CACHE or ~/.cache/navgpt2, one dir per spec."""
+    """Where `resolve_backbone('tiny-random')` keeps its build: $NAVGPT2_CACHE or ~/.cache/navgpt2, one dir per
+    spec."""
     root = Path(os.environ.get("NAVGPT2_CACHE") or Path.home() / ".cache" / "navgpt2")
-    return root / f"tiny-seed{seed}-{_tiny_spec_hash(get_preset('tiny'), seed, 't5')}"
+    return root / f"tiny-seed{seed}-{_tiny_spec_hash(get_preset(RANDOM_TINY), seed, 't5')}"
+
+
+def is_backbone_dir(path: str | Path) -> bool:
+    """A full HF backbone directory, or a stage-1 directory (base reference + tuned Q-former)."""
+    p = Path(path)
+    return (p / "config.json").is_file() or (p / STAGE1_FILE).is_file()
 
 
 def resolve_backbone(name: str, backbone_path: str | Path | None = None) -> Path:
-    """The local HF directory of a preset. `tiny` is built once into its cache dir; real presets are looked up in
-    `backbone_path` (the model dir itself, or `DIR/{name}`, or `DIR/{repo name}`), then in the HF cache (offline)."""
+    """The local directory of a backbone: `name` is a preset or a backbone directory (e.g. written by
+    `navgpt2 tune-qformer`). `tiny-random` is built once into its cache dir; `tiny` is the pretrained tiny shipped in
+    the repository; real presets are looked up in `backbone_path` (the model dir itself, or `DIR/{name}`, or
+    `DIR/{repo name}`), then in the HF cache (offline)."""
+    if name not in load_presets() and is_backbone_dir(name):
+        return Path(name)
     preset = get_preset(name)
+    if preset.shipped is not None:
+        if backbone_path is not None and is_backbone_dir(backbone_path):
+            return Path(backbone_path)
+        out = PRESETS_PATH.parents[1] / preset.shipped
+        if not (out / "config.json").is_file():
+            raise InputError(out, f"the shipped '{name}' backbone is missing (re-create it: navgpt2 pretrain-tiny)")
+        return out
     if preset.tiny is not None:
         if backbone_path is not None and (Path(backbone_path) / "config.json").is_file():
             return Path(backbone_path)
@@ -164,7 +189,7 @@ def build_tiny_backbone(out_dir: str | Path, seed: int = 0, family: str = "t5") 
 
     from pipeline.tokenizer import build_llm_tokenizer, build_qformer_tokenizer
 
-    out_dir, spec = Path(out_dir), get_preset("tiny").tiny
+    out_dir, spec = Path(out_dir), get_preset(RANDOM_TINY).tiny
     llm_tok = build_llm_tokenizer(family, spec["llm_vocab_size"])
     q_tok = build_qformer_tokenizer(spec["qformer_vocab_size"])
     vocab = llm_tok.get_vocab_size()
@@ -235,6 +260,12 @@ def _file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def weights_digest(path: Path) -> str:
+    """sha256 over the weight files of a directory (name and content hash of each, sorted)."""
+    files = sorted([*Path(path).glob("*.safetensors"), *Path(path).glob("*.bin")])
+    return hashlib.sha256("".join(f"{p.name}:{_file_sha256(p)}\n" for p in files).encode()).hexdigest()
+
+
 def _add_nav_tokens(model: Any, tokenizer: Any, family: str) -> list[int]:
     """Add NavGPT-2's tokens; resize the LLM's embeddings (and an untied lm_head) to the tokenizer length, new rows
     = mean of the rows of the tokens that were there before (official: `input_embeddings[:-num_new].mean(0)`)."""
@@ -286,7 +317,7 @@ def _marker_span(ids: Sequence[int], inst_ids: Sequence[int], text: str) -> tupl
 def instruction_token_counts(backbone_dir: str | Path, instructions: Sequence[str]) -> list[int]:
     """How many latent rows each instruction gets (tokens strictly between the markers), from the tokenizer alone,
     so that extraction can plan the ragged store's offsets before any model is loaded."""
-    tokenizer = AutoTokenizer.from_pretrained(Path(backbone_dir), local_files_only=True)
+    tokenizer = AutoTokenizer.from_pretrained(stage1_base(backbone_dir) or Path(backbone_dir), local_files_only=True)
     tokenizer.add_tokens(
         [AddedToken(t, special=True, normalized=False) for t in prompts.NAV_TOKENS], special_tokens=True
     )
@@ -324,6 +355,7 @@ class FrozenVLM:
         self.model, self.tokenizer, self.qformer_tokenizer = model, tokenizer, qformer_tokenizer
         self.image_processor, self.path, self.name, self.family = image_processor, path, name, family
         self.new_token_ids = new_token_ids
+        self.stage1_of: Path | None = None  # base backbone dir when this is a stage-1 (tuned Q-former) backbone
         cfg = model.config
         self.d_model = int(cfg.text_config.hidden_size if family == "llama" else cfg.text_config.d_model)
         self.num_query_tokens = int(cfg.num_query_tokens)
@@ -339,8 +371,10 @@ class FrozenVLM:
              name: str | None = None) -> FrozenVLM:  # fmt: skip
         """Load a local HF InstructBLIP directory, offline (`local_files_only`), and add NavGPT-2's tokens."""
         path = Path(path)
+        if (path / STAGE1_FILE).is_file():
+            return cls._load_stage1(path, device=device, dtype=dtype, name=name)
         if not (path / "config.json").is_file():
-            raise InputError(path, "not a backbone directory (no config.json)")
+            raise InputError(path, f"not a backbone directory (no config.json or {STAGE1_FILE})")
         try:
             config = InstructBlipConfig.from_pretrained(path, local_files_only=True)
             family = {"t5": "t5", "llama": "llama"}.get(config.text_config.model_type)
@@ -365,15 +399,52 @@ class FrozenVLM:
         return cls(model, tokenizer, qtok, image_processor, path, name or path.name, family, new_ids)
 
     @classmethod
+    def _load_stage1(cls, path: Path, device: str, dtype: torch.dtype, name: str | None) -> FrozenVLM:
+        """A `navgpt2 tune-qformer` directory: load its base backbone, then overwrite the stage-1 parameters."""
+        from safetensors.torch import load_file
+
+        from pipeline.jsonio import read_json
+
+        base_dir, meta = stage1_base(path), read_json(path / STAGE1_FILE)
+        base_hash = meta["base"].get("weights_hash")
+        if not isinstance(base_hash, str):
+            raise InputError(path / STAGE1_FILE, "expected the sha256 of the base's weights", field="base.weights_hash")
+        if not (base_dir / "config.json").is_file():
+            raise InputError(path / STAGE1_FILE, f"base backbone {base_dir} not found (field 'base.path')")
+        found = weights_digest(base_dir)
+        if found != base_hash:
+            raise InputError(path / STAGE1_FILE, f"base backbone {base_dir} has other weights than the ones tuned "
+                             f"(field 'base.weights_hash': {base_hash[:12]}, found {found[:12]})")  # fmt: skip
+        vlm = cls.load(base_dir, device=device, dtype=dtype, name=name or path.name)
+        try:
+            tuned = load_file(path / STAGE1_WEIGHTS)
+        except (OSError, ValueError) as e:
+            raise InputError(path / STAGE1_WEIGHTS, f"cannot read the tuned Q-former ({e})") from None
+        params = dict(vlm.model.named_parameters())
+        want = {k for k in params if k.startswith(STAGE1_PREFIXES)}
+        if set(tuned) != want:
+            odd = sorted(set(tuned) ^ want)[0]
+            raise InputError(path / STAGE1_WEIGHTS, f"tensor set differs from the base's stage-1 parameters (e.g. {odd!r})")
+        with torch.no_grad():
+            for k, v in tuned.items():
+                if v.shape != params[k].shape:
+                    raise InputError(path / STAGE1_WEIGHTS, f"tensor {k!r} has shape {tuple(v.shape)}, base has {tuple(params[k].shape)}")
+                params[k].copy_(v.to(params[k].dtype))
+        vlm.path, vlm.stage1_of = path, base_dir
+        return vlm
+
+    @classmethod
     def from_preset(cls, name: str, backbone_path: str | Path | None = None, device: str = "cpu",
                     dtype: torch.dtype = torch.float32) -> FrozenVLM:  # fmt: skip
         return cls.load(resolve_backbone(name, backbone_path), device=device, dtype=dtype, name=name)
 
     @cached_property
     def weights_hash(self) -> str:
-        """sha256 over the weight files (name and content hash of each, sorted)."""
-        files = sorted([*self.path.glob("*.safetensors"), *self.path.glob("*.bin")])
-        return hashlib.sha256("".join(f"{p.name}:{_file_sha256(p)}\n" for p in files).encode()).hexdigest()
+        """sha256 over the weight files (name and content hash of each, sorted); with the base's for stage 1."""
+        if self.stage1_of is None:
+            return weights_digest(self.path)
+        # a stage-1 dir: its tuned tensors on top of the base's weights
+        return hashlib.sha256(f"base:{weights_digest(self.stage1_of)}\n{weights_digest(self.path)}".encode()).hexdigest()
 
     @cached_property
     def config_hash(self) -> str:
@@ -383,10 +454,11 @@ class FrozenVLM:
                if k not in ("transformers_version", "_name_or_path", "dtype", "torch_dtype")}  # fmt: skip
         h = hashlib.sha256(json.dumps(cfg, sort_keys=True, default=str).encode())
         h.update(json.dumps([prompts.NAV_TOKENS, self.new_token_ids]).encode())
+        files_dir = self.stage1_of or self.path  # a stage-1 dir uses its base's tokenizers and image processor
         for rel in ("tokenizer.json", "spiece.model", "tokenizer.model", "preprocessor_config.json",
                     f"{QFORMER_SUBFOLDER}/tokenizer.json", f"{QFORMER_SUBFOLDER}/vocab.txt"):  # fmt: skip
-            if (self.path / rel).is_file():
-                h.update(f"{rel}:{_file_sha256(self.path / rel)}\n".encode())
+            if (files_dir / rel).is_file():
+                h.update(f"{rel}:{_file_sha256(files_dir / rel)}\n".encode())
         return h.hexdigest()
 
     def preprocess(self, images: Sequence[np.ndarray]) -> torch.Tensor:
@@ -407,6 +479,11 @@ class FrozenVLM:
     def image_tokens(self, pixel_values: torch.Tensor | None, qformer_text: str | Sequence[str],
                      vit_features: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:  # fmt: skip
         """ViT (skipped given `vit_features`) -> Q-former with text -> projection. [n, 32, d_model], model dtype."""
+        return self.encode_images(pixel_values, qformer_text, vit_features)
+
+    def encode_images(self, pixel_values: torch.Tensor | None, qformer_text: str | Sequence[str],
+                      vit_features: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:  # fmt: skip
+        """`image_tokens` with autograd (training: stage 1, the tiny pre-training)."""
         vm = self.model.vision_model
         if vit_features is not None:
             feats = torch.as_tensor(vit_features)
@@ -450,6 +527,56 @@ class FrozenVLM:
             return embeds
         flat = image_tokens.reshape(-1, self.d_model).to(embeds.dtype)  # [k * 32, d]
         return embeds.masked_scatter(is_ph[..., None], flat)
+
+    def lm_loss(self, prompts_: Sequence[str], image_tokens: torch.Tensor | None, targets: Sequence[str]) -> torch.Tensor:
+        """The LLM's language-modelling loss of `targets` given `prompts_` with `image_tokens` spliced in reading order
+        (mean over target tokens, as LAVIS/HF). FlanT5: prompt -> encoder, target -> decoder labels (+ `</s>`).
+        Vicuna: prompt + target in one causal sequence, the prompt's positions masked out of the loss."""
+        tok = self.tokenizer
+        enc = tok(list(prompts_), padding="longest", return_tensors="pt")
+        if self.family == "t5":
+            lab = tok(list(targets), padding="longest", return_tensors="pt")
+            labels = lab["input_ids"].masked_fill(lab["attention_mask"] == 0, -100).to(self.device)
+            embeds = self.embed(enc["input_ids"], image_tokens)
+            out = self.model.language_model(inputs_embeds=embeds, attention_mask=enc["attention_mask"].to(self.device),
+                                            labels=labels)  # fmt: skip
+            return out.loss
+        seqs, masks = [], []
+        for p_ids, t in zip(tok(list(prompts_))["input_ids"], targets, strict=True):
+            t_ids = tok(t, add_special_tokens=False)["input_ids"] + [tok.eos_token_id]
+            seqs.append(p_ids + t_ids)
+            masks.append([0] * len(p_ids) + [1] * len(t_ids))
+        width = max(map(len, seqs))
+        ids = torch.tensor([q + [tok.pad_token_id] * (width - len(q)) for q in seqs])
+        attn = torch.tensor([[1] * len(q) + [0] * (width - len(q)) for q in seqs])
+        in_target = torch.tensor([m + [0] * (width - len(m)) for m in masks]).bool()
+        labels = ids.masked_fill(~in_target, -100).to(self.device)
+        out = self.model.language_model(inputs_embeds=self.embed(ids, image_tokens), attention_mask=attn.to(self.device),
+                                        labels=labels)  # fmt: skip
+        return out.loss
+
+    def save(self, out_dir: str | Path, extra: dict[str, Any] | None = None) -> Path:
+        """Write this backbone (weights, config, tokenizers with NavGPT-2's tokens, image processor) as a normal HF
+        directory, atomically (temp dir, fsync, rename); `extra` goes to `navgpt2_backbone.json`."""
+        out_dir = Path(out_dir)
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}."))
+        try:
+            self.model.save_pretrained(tmp)
+            self.tokenizer.save_pretrained(tmp)
+            self.qformer_tokenizer.save_pretrained(tmp / QFORMER_SUBFOLDER)
+            self.image_processor.save_pretrained(tmp)
+            if extra is not None:
+                (tmp / "navgpt2_backbone.json").write_text(json.dumps(extra, indent=2, sort_keys=True) + "\n")
+            _fsync_tree(tmp)
+            old = out_dir.with_name(f".{out_dir.name}.old")
+            if out_dir.exists():
+                os.rename(out_dir, old)
+            os.rename(tmp, out_dir)
+            shutil.rmtree(old, ignore_errors=True)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        return out_dir
 
     def _hidden(self, embeds: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
         """Last encoder layer (T5) or last decoder layer after the final norm (LLaMA). [B, T, d]"""
@@ -498,7 +625,17 @@ class FrozenVLM:
                  max_new_tokens: int = 256, length_penalty: float = 1.0) -> str:  # fmt: skip
         """Splice `image_tokens` [k, 32, d] (k runs of placeholders in `prompt`) and generate with the LLM (official
         defaults: beam 5, repetition penalty 1.5, 256 new tokens, length penalty 1, greedy beams, min length 1)."""
-        enc = self.tokenizer([prompt], return_tensors="pt")
+        return self.generate_many([prompt], image_tokens, num_beams, repetition_penalty, max_new_tokens, length_penalty)[0]
+
+    @torch.inference_mode()
+    def generate_many(self, prompts_: Sequence[str], image_tokens: torch.Tensor | None, num_beams: int = 5,
+                      repetition_penalty: float = 1.5, max_new_tokens: int = 256,
+                      length_penalty: float = 1.0) -> list[str]:  # fmt: skip
+        """`generate` for a batch of prompts (right-padded; the image tokens of all prompts in reading order).
+        FlanT5 only for batches: a decoder-only LLM would need left padding."""
+        if len(prompts_) > 1 and self.family != "t5":
+            raise ValueError("batched generation needs an encoder-decoder LLM; generate one prompt at a time")
+        enc = self.tokenizer(list(prompts_), padding="longest", return_tensors="pt")
         embeds = self.embed(enc["input_ids"], image_tokens)
         with warnings.catch_warnings():  # as official: the penalty covers generated tokens, not the prompt
             warnings.filterwarnings("ignore", message="Passing `repetition_penalty` with `inputs_embeds`")
@@ -514,4 +651,4 @@ class FrozenVLM:
                 num_return_sequences=1,
                 pad_token_id=self.tokenizer.pad_token_id,
             )
-        return self.tokenizer.decode(out[0], skip_special_tokens=True).strip()
+        return [t.strip() for t in self.tokenizer.batch_decode(out, skip_special_tokens=True)]

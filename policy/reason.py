@@ -62,12 +62,14 @@ class StepRecord:
     commitment: str  # "candidate 2" | "direction left" | "stop" | "none"
     action: str  # "candidate i" | "stop" | "ghost <viewpoint>"
     agreement: str
+    grounding: str | None = None  # demo worlds, steps to a candidate: "decision" | "elsewhere" | "no"
 
     def block(self) -> str:
         cands = "; ".join(f"{c['index']}: {c['degrees']:+.0f} deg {c['direction']}" for c in self.candidates)
         return (f"step {self.step} at {self.viewpoint[:8]}  candidates [{cands}]\n"
                 f"  reasoning: {self.reasoning or '(empty)'}\n"
-                f"  policy: {self.action}; reasoning commits to: {self.commitment} -> {self.agreement}")  # fmt: skip
+                f"  policy: {self.action}; reasoning commits to: {self.commitment} -> {self.agreement}"
+                + (f"; names the destination: {self.grounding}" if self.grounding else ""))  # fmt: skip
 
 
 @dataclass
@@ -86,11 +88,23 @@ class ReasonReport:
             groups[s.step].append(s.agreement == "agree")
         return {k: float(np.mean(v)) for k, v in sorted(groups.items())}
 
+    def grounding_rates(self) -> dict[str, float] | None:
+        """Share of steps to a candidate whose reasoning names where it leads: in its decision sentence, anywhere."""
+        g = [s.grounding for s in self.steps if s.grounding is not None]
+        if not g:
+            return None
+        return {"decision": sum(x == "decision" for x in g) / len(g), "anywhere": sum(x != "no" for x in g) / len(g),
+                "steps": len(g)}  # fmt: skip
+
     def summary(self) -> str:
         counts = Counter(s.agreement for s in self.steps)
         lines = [f"{len(self.metrics)} episodes, {len(self.steps)} steps; agreement {100 * self.agreement_rate():.1f}% "
                  f"({', '.join(f'{k} {counts.get(k, 0)}' for k in AGREEMENTS)})",  # fmt: skip
                  "by step: " + ", ".join(f"{k}: {100 * v:.0f}%" for k, v in self.by_step().items())]
+        g = self.grounding_rates()
+        if g is not None:
+            lines.append(f"grounding: {100 * g['decision']:.1f}% of {g['steps']} steps name the chosen candidate's "
+                         f"destination in the decision sentence ({100 * g['anywhere']:.1f}% anywhere)")  # fmt: skip
         for iid, m in list(self.metrics.items())[:5]:
             lines.append(f"{iid}: " + "  ".join(f"{k} {m[k]:.2f}" for k in ("TL", "NE", "SR", "SPL", "nDTW")))
         return "\n".join(lines)
@@ -129,6 +143,11 @@ def run_reason(cfg: ReasonConfig, instr_ids: list[str] | None = None, split: str
     source = make_source(cfg.images, cfg.data_dir)
     gen = GenerationConfig(cfg.num_beams, cfg.repetition_penalty, cfg.max_new_tokens, cfg.length_penalty)
     env = NavEnv(data, store, blind=meta.train.blind)
+    labeller = None
+    if (Path(cfg.data_dir) / "world").is_dir():  # a demo world: its labels say where each candidate leads
+        from pipeline.demo.captions import DemoLabeller
+
+        labeller = DemoLabeller(cfg.data_dir)
     res = rollout(model.eval(), env, [ep for _, ep in chosen_eps], "argmax", bf16=meta.train.bf16, max_steps=meta.train.max_steps)
     steps: list[StepRecord] = []
     seen_step: Counter = Counter()
@@ -150,7 +169,7 @@ def run_reason(cfg: ReasonConfig, instr_ids: list[str] | None = None, split: str
         out = reason_step(vlm, ep.instruction, views, rel, gen)
         chosen = res.log.chosen[s]
         idx = _candidate_of(env, res.states[res.log.episode[s]], vp, chosen, cands)
-        com = commitment(out.text, len(cands))
+        com = commitment(out.text, len(cands), out.rel_degrees)
         if chosen is not None and idx is None:  # a far ghost node whose first hop is not a candidate here
             agree = "no commitment" if com.kind == "none" else "disagree"
         else:
@@ -163,6 +182,7 @@ def run_reason(cfg: ReasonConfig, instr_ids: list[str] | None = None, split: str
             commitment={"candidate": f"candidate {com.candidate}", "direction": f"direction {com.direction}"}.get(com.kind, com.kind),
             action="stop" if chosen is None else (f"candidate {idx}" if idx is not None else f"ghost {chosen[:8]}"),
             agreement=agree,
+            grounding=None if labeller is None or idx is None else _grounding(labeller, ep.scan, vp, cands[idx].viewpoint, out.text),
         )  # fmt: skip
         steps.append(rec)
         echo(rec.block())
@@ -179,6 +199,13 @@ def run_reason(cfg: ReasonConfig, instr_ids: list[str] | None = None, split: str
     if cfg.out is not None:
         rep.files = _write_outputs(cfg.out, rep, chosen_eps, preds, data, source)
     return rep
+
+
+def _grounding(labeller, scan: str, vp: str, target: str, text: str) -> str:
+    from pipeline.grounding import grounding
+
+    g = grounding(text, labeller.target_words(scan, vp, target))
+    return "decision" if g.decision else "elsewhere" if g.anywhere else "no"
 
 
 def _candidate_of(env: NavEnv, st, vp: str, chosen: str | None, cands) -> int | None:
@@ -247,6 +274,11 @@ def _write_outputs(out: Path, rep: ReasonReport, chosen_eps, preds, data: DataDi
     files = [out / "reasoning.jsonl"]
     lines = "".join(json.dumps(s.__dict__) + "\n" for s in rep.steps)
     atomic_write_bytes(files[0], lines.encode())
+    counts = Counter(s.agreement for s in rep.steps)
+    summary = {"episodes": len(rep.metrics), "steps": len(rep.steps), "agreement": rep.agreement_rate(),
+               "counts": {k: counts.get(k, 0) for k in AGREEMENTS}, "grounding": rep.grounding_rates()}  # fmt: skip
+    files.append(out / "summary.json")
+    atomic_write_bytes(files[-1], (json.dumps(summary, indent=2) + "\n").encode())
     pred_of = {p["instr_id"]: [v for v, _, _ in p["trajectory"]] for p in preds}
     for _, ep in chosen_eps[:20]:  # pages for the first 20 episodes (a split run writes the JSONL for all)
         png = out / f"{ep.instr_id}_map.png"

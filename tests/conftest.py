@@ -129,3 +129,13 @@ def write_grid_dir(root: Path, n: int = 3) -> Path:
 @pytest.fixture
 def grid_dir(tmp_path: Path) -> Path:
     return write_grid_dir(tmp_path / "data")
+
+
+@pytest.fixture(scope="session")
+def tiny_world(tmp_path_factory) -> Path:
+    """The tiny demo world (seed 0), generated once per test session (about a second)."""
+    from pipeline.demo import generate_world
+
+    out = tmp_path_factory.mktemp("world") / "tiny"
+    generate_world(out, seed=0, size="tiny")
+    return out

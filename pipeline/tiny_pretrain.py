@@ -1,0 +1,172 @@
+"""The demo's stand-in for the public InstructBLIP checkpoint: the `tiny-random` InstructBLIP pre-trained, all of it,
+on the demo world's candidate views, then frozen and shipped as the `tiny` preset (`navgpt2 pretrain-tiny`).
+
+A randomly initialised frozen LLM cannot produce language and its latents carry only what random features keep,
+so on the demo world there would be nothing for stage 1 to unlock and little for the policy to ground. Here the
+model learns, with the LLM's own language-modelling loss, three instruction-following tasks on a view:
+- describe (Q-former text = the store's fixed view query, LLM prompt = the image slot alone, exactly the context
+  in which the store's view latents are taken): "This way leads to the kitchen. I can see a red table.";
+- where does this direction lead: "To the kitchen.";
+- which objects are visible: "I can see a red table." / "I see no furniture."
+Targets come from `pipeline.demo.captions` (the renderer's own ray caster), views from the training houses only, so
+val_unseen stays unseen. Same data, seed and thread count -> the same weights (no dropout, fixed sample order).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline import prompts
+from pipeline.demo.captions import DemoLabeller, ViewLabels
+from pipeline.errors import InputError
+from pipeline.vlm_optim import param_groups, warmup_cosine_lr
+
+log = logging.getLogger(__name__)
+
+QUESTIONS = ("", "Where does this direction lead?", "What objects can you see?")  # task 0: describe (no question)
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    steps: int = 800
+    batch_size: int = 32
+    lr: float = 1e-3
+    warmup_steps: int = 50
+    weight_decay: float = 0.05
+    grad_clip: float = 1.0
+    seed: int = 0
+    split: str = "train"  # the houses whose views are learnt
+    eval_split: str = "val_unseen"  # caption accuracy measured on these (unseen) houses
+    eval_views: int = 256
+    max_views: int = 0  # training views kept (0 = all; a seeded subset, for tests)
+    bf16: bool = True  # autocast (AMX); weights stay float32
+
+    def __post_init__(self) -> None:
+        if min(self.steps, self.batch_size, self.eval_views) < 1 or self.lr <= 0:
+            raise ValueError(f"invalid pre-training settings: {self}")
+
+
+def task_text(lab: ViewLabels, task: int) -> tuple[str, str, str]:
+    """(Q-former text, LLM prompt, target) of one task on one view."""
+    slot = prompts.view_prompt(prompts.NUM_QUERY_TOKENS)
+    if task == 0:
+        return prompts.VIEW_QUERY, slot, lab.caption()
+    target = lab.where_text() if task == 1 else lab.objects_text()
+    return QUESTIONS[task], f"{slot} {QUESTIONS[task]}", target
+
+
+def render_views(labeller: DemoLabeller, labels: list[ViewLabels], vlm) -> torch.Tensor:
+    """Preprocessed pixels of the labelled views, float16 [n, 3, 224, 224] (rendered once, viewpoint by viewpoint)."""
+    from pipeline.extract_units import make_source
+
+    source = make_source("demo", labeller.data.root)
+    out = torch.empty(len(labels), 3, 224, 224, dtype=torch.float16)
+    i = 0
+    while i < len(labels):
+        j = i
+        while j < len(labels) and labels[j][:2] == labels[i][:2]:
+            j += 1
+        batch = source.load(labels[i].scan, labels[i].viewpoint, [lab.view_index for lab in labels[i:j]])
+        out[i:j] = vlm.preprocess(list(batch.pixels)).to(torch.float16)
+        i = j
+    return out
+
+
+_LEADS = re.compile(r"leads to (.*?)\.")
+
+
+def caption_scores(texts: list[str], labels: list[ViewLabels]) -> dict[str, float]:
+    """Generated descriptions against the labels: destination phrase exact, and object recall / precision."""
+    where_ok, hit, named, truth = 0, 0, 0, 0
+    for text, lab in zip(texts, labels, strict=True):
+        m = _LEADS.search(text)
+        where_ok += bool(m) and m.group(1) == " and ".join(lead.phrase() for lead in lab.leads)
+        said = {o for o in re.findall(r"\ban? (\w+ [\w ]+?)(?= and\b|,|\.)", text.split(". ", 1)[-1])}
+        hit += len(said & set(lab.objects))
+        named += len(said)
+        truth += len(lab.objects)
+    n = max(len(texts), 1)
+    return {"destination_acc": 100 * where_ok / n, "object_recall": 100 * hit / max(truth, 1),
+            "object_precision": 100 * hit / max(named, 1)}  # fmt: skip
+
+
+def describe(vlm, pixels: torch.Tensor, batch: int = 64) -> list[str]:
+    """Greedy descriptions of views (task 0), as the frozen model produces them."""
+    out = []
+    slot = prompts.view_prompt(vlm.num_query_tokens)
+    for i in range(0, len(pixels), batch):
+        px = pixels[i : i + batch].float()
+        toks = vlm.image_tokens(px, prompts.VIEW_QUERY)
+        out += vlm.generate_many([slot] * len(px), toks, num_beams=1, repetition_penalty=1.0, max_new_tokens=40)
+    return out
+
+
+def pretrain_tiny(cfg: PretrainConfig, data_dir: str | Path, out_dir: str | Path, base: str = "tiny-random",
+                  echo=print) -> dict:  # fmt: skip
+    """Pre-train `base` on the demo world at `data_dir`; write the frozen result to `out_dir` (a backbone dir)."""
+    from pipeline import vlm as vlm_mod
+
+    data_dir, out_dir = Path(data_dir), Path(out_dir)
+    if not (data_dir / "world").is_dir():
+        raise InputError(data_dir / "world", "not a demo world (pre-training needs the world files: navgpt2 demo-world)")
+    t0 = time.perf_counter()
+    labeller = DemoLabeller(data_dir)
+    labels, held = labeller.split_labels(cfg.split), labeller.split_labels(cfg.eval_split)
+    rng = np.random.default_rng(cfg.seed)
+    held = [held[i] for i in sorted(rng.choice(len(held), size=min(cfg.eval_views, len(held)), replace=False))]
+    if cfg.max_views:
+        labels = [labels[i] for i in sorted(rng.choice(len(labels), size=min(cfg.max_views, len(labels)), replace=False))]
+    vlm = vlm_mod.FrozenVLM.from_preset(base)
+    pixels, held_px = render_views(labeller, labels, vlm), render_views(labeller, held, vlm)
+    t_data = time.perf_counter() - t0
+    echo(f"{len(labels)} training views ({cfg.split}), {len(held)} held-out views ({cfg.eval_split}); "
+         f"rendered in {t_data:.0f} s")  # fmt: skip
+    before = caption_scores(describe(vlm, held_px), held)
+
+    model = vlm.model
+    torch.manual_seed(cfg.seed)
+    model.train().requires_grad_(True)
+    opt = torch.optim.AdamW(param_groups(model.named_parameters(), cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.999))
+    t1, losses = time.perf_counter(), []
+    for step in range(cfg.steps):
+        for g in opt.param_groups:
+            g["lr"] = warmup_cosine_lr(step, cfg.steps, cfg.lr, cfg.warmup_steps)
+        idx = rng.integers(len(labels), size=cfg.batch_size)
+        tasks = rng.integers(len(QUESTIONS), size=cfg.batch_size)
+        qtext, prompt, target = zip(*(task_text(labels[i], int(t)) for i, t in zip(idx, tasks, strict=True)), strict=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            toks = vlm.encode_images(pixels[torch.as_tensor(idx)].float(), list(qtext))
+            loss = vlm.lm_loss(prompt, toks, target)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+        losses.append(loss.item())
+        if (step + 1) % 100 == 0 or step + 1 == cfg.steps:
+            rate = (step + 1) * cfg.batch_size / (time.perf_counter() - t1)
+            echo(f"step {step + 1}/{cfg.steps}  loss {np.mean(losses[-100:]):.3f}  {rate:.0f} samples/s")
+    t_train = time.perf_counter() - t1
+    model.eval().requires_grad_(False)
+    after = caption_scores(describe(vlm, held_px), held)
+    summary = {
+        "recipe": asdict(cfg),
+        "base": base,
+        "data": {"world": str(data_dir), "train_views": len(labels), "held_out_views": len(held)},
+        "final_loss": float(np.mean(losses[-100:])),
+        "held_out_before": before,
+        "held_out_after": after,
+        "seconds": {"render": round(t_data, 1), "train": round(t_train, 1)},
+        "threads": torch.get_num_threads(),
+        "command": f"navgpt2 pretrain-tiny --data-dir {data_dir} --out {out_dir}",
+    }
+    vlm.save(out_dir, extra={"pretrain": summary})
+    echo(json.dumps({"held_out_before": before, "held_out_after": after}))
+    return summary

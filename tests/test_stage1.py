@@ -1,0 +1,114 @@
+"""Stage 1 (`tune-qformer`): only the Q-former side learns, the output is a backbone dir that loads on top of its
+base and that extraction accepts, runs repeat, and the data is validated."""
+
+import json
+import shutil
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cli import app
+from pipeline.errors import InputError
+from pipeline.navgpt_instruct import read_stage1_records
+from pipeline.stage1 import Stage1Config, ViewFeatures, batch_loss, record_targets, tune_qformer
+from pipeline.vlm import STAGE1_FILE, STAGE1_PREFIXES, STAGE1_WEIGHTS, FrozenVLM
+
+CFG = Stage1Config(epochs=1, lr=1e-3, warmup_steps=2, batch_size=4, micro_batch=2, train_limit=8, val_limit=3,
+                   val_max_new_tokens=6)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tuned(tiny_world, tiny_backbone, tmp_path_factory):
+    out = tmp_path_factory.mktemp("stage1") / "tuned"
+    manifest = tune_qformer(CFG, tiny_world, str(tiny_backbone), out, echo=lambda *_: None)
+    return out, manifest
+
+
+def test_output_is_base_plus_tuned_qformer(tuned, tiny_backbone):
+    out, manifest = tuned
+    assert sorted(p.name for p in out.iterdir()) == sorted([STAGE1_FILE, STAGE1_WEIGHTS])
+    base, vlm = FrozenVLM.load(tiny_backbone), FrozenVLM.load(out)
+    assert vlm.stage1_of == tiny_backbone and vlm.weights_hash != base.weights_hash
+    assert vlm.config_hash == base.config_hash
+    a, b = dict(base.model.named_parameters()), dict(vlm.model.named_parameters())
+    changed = {k for k in a if not torch.equal(a[k], b[k])}
+    assert changed and all(k.startswith(STAGE1_PREFIXES) for k in changed)
+    assert any(k.startswith("qformer.") for k in changed) and any(k.startswith("language_projection") for k in changed)
+    assert manifest["stage1"]["best_epoch"] in (0, 1) and len(manifest["stage1"]["history"]) == 2
+
+
+def test_same_seed_same_tensors(tuned, tiny_world, tiny_backbone, tmp_path):
+    manifest = tune_qformer(CFG, tiny_world, str(tiny_backbone), tmp_path / "again", echo=lambda *_: None)
+    assert manifest["tensors_sha256"] == tuned[1]["tensors_sha256"]
+
+
+def test_only_stage1_parameters_get_gradients_and_the_loss_falls(tiny_world, tiny_backbone):
+    from pipeline.extract_units import make_source
+    from pipeline.stage1 import _trainable
+
+    vlm = FrozenVLM.load(tiny_backbone)
+    recs = read_stage1_records(tiny_world / "annotations" / "NavGPT_train.json")[:2]
+    feats = ViewFeatures(vlm, make_source("demo", tiny_world))
+    named = _trainable(vlm.model)
+    for _, p in named:
+        p.requires_grad_(True)
+    opt = torch.optim.AdamW([p for _, p in named], lr=3e-3)
+    losses = []
+    for _ in range(15):
+        opt.zero_grad()
+        loss = batch_loss(vlm, recs, feats)
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert all(p.grad is None for n, p in vlm.model.named_parameters() if not n.startswith(STAGE1_PREFIXES))
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def test_extract_accepts_the_stage1_dir(tuned, tiny_world, tmp_path):
+    from pipeline.extract import ExtractConfig, run_extract
+    from pipeline.store import LatentStore
+
+    out, _ = tuned
+    run_extract(ExtractConfig(split="val_unseen", data_dir=tiny_world, store=tmp_path / "s.zarr", backbone=str(out)))
+    from pipeline.manifest import backbone_fingerprint
+
+    m = LatentStore(tmp_path / "s.zarr").manifest
+    assert m["backbone"]["name"] == str(out) and m["backbone"]["d_model"] == 128
+    assert m["backbone"]["weights_hash"] != backbone_fingerprint(FrozenVLM.load(out).stage1_of, "base")["weights_hash"]
+
+
+def test_changed_base_is_refused(tuned, tiny_backbone, tmp_path):
+    out, _ = tuned
+    base = tmp_path / "base"
+    shutil.copytree(tiny_backbone, base)
+    meta = json.loads((out / STAGE1_FILE).read_text())
+    meta["base"]["path"] = str(base)
+    moved = tmp_path / "tuned"
+    shutil.copytree(out, moved)
+    (moved / STAGE1_FILE).write_text(json.dumps(meta))
+    FrozenVLM.load(moved)  # same weights elsewhere: fine
+    with open(base / "model.safetensors", "r+b") as f:
+        f.seek(-8, 2)
+        f.write(b"\x01" * 8)
+    with pytest.raises(InputError, match="base.weights_hash"):
+        FrozenVLM.load(moved)
+
+
+def test_record_targets_follow_the_demo_paths(tiny_world):
+    from pipeline.datadir import DataDir
+
+    recs = read_stage1_records(tiny_world / "annotations" / "NavGPT_val.json")
+    targets = record_targets(DataDir(tiny_world), recs)
+    assert all(t is not None for t in targets)
+    assert all(t in {vp for vp, _, _ in r.candidates} for r, t in zip(recs, targets, strict=True))
+
+
+def test_cli_refuses_a_data_dir_without_navgpt_records(tiny_world, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(tiny_world, data)
+    (data / "annotations" / "NavGPT_train.json").unlink()
+    r = CliRunner().invoke(app, ["tune-qformer", "--data-dir", str(data), "--out", str(tmp_path / "o"),
+                                 "--backbone", "tiny-random"])  # fmt: skip
+    assert r.exit_code == 2 and "NavGPT_train.json" in r.output and "Traceback" not in r.output
+    assert len(r.output.strip().splitlines()) == 1 and not (tmp_path / "o").exists()

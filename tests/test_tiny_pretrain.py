@@ -1,0 +1,87 @@
+"""The pretrained tiny VLM: view labels from the demo geometry, a deterministic pre-training, and the shipped
+`tiny` preset describing views of houses it never saw."""
+
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.candidates import viewpoint_candidates
+from pipeline.demo.captions import DemoLabeller, Leads, ViewLabels
+from pipeline.vlm import FrozenVLM, resolve_backbone
+
+
+def test_leads_name_the_target_room(tiny_world):
+    lab = DemoLabeller(tiny_world)
+    scan = lab.data.scans()[0]
+    w = lab.world(scan)
+    vps = {v["id"]: v for v in w["viewpoints"]}
+    n_checked = 0
+    for vp in lab.data.graph(scan).viewpoints:
+        for c in viewpoint_candidates(lab.data.graph(scan), vp):
+            got, dst = lab.leads_to(scan, vp, c.viewpoint), vps[c.viewpoint]
+            if dst["stairs"]:
+                assert got == Leads("stairs", "")
+            elif dst["room"] is not None:
+                assert got == Leads("room", w["rooms"][dst["room"]]["type"])
+            else:
+                assert got.kind == "doorway" and got.room in {"", *(w["rooms"][r]["type"] for r in w["doors"][dst["door"]]["rooms"])}
+            n_checked += 1
+    assert n_checked > 20
+
+
+def test_object_in_front_is_labelled(tiny_world):
+    """A big object 1-3 m in front of a viewpoint of its room is among the labels of the view facing it."""
+    lab = DemoLabeller(tiny_world)
+    found = 0
+    for scan in lab.data.scans():
+        w = lab.world(scan)
+        for vp in w["viewpoints"]:
+            for o in w["objects"]:
+                dx, dy = o["center"][0] - vp["position"][0], o["center"][1] - vp["position"][1]
+                if vp["room"] != o["room"] or not 1.0 < math.hypot(dx, dy) < 3.0 or min(o["size"][:2]) < 0.6:
+                    continue
+                view = round((math.atan2(dx, dy) % (2 * math.pi)) / (math.pi / 6)) % 12 + 12
+                if o["center"][2] - o["size"][2] / 2 > 1.2:  # wall-mounted high: may leave the view
+                    continue
+                assert f"{o['colour']} {o['type']}" in lab.objects_in_view(scan, vp["id"], view), (scan, vp["id"], o)
+                found += 1
+    assert found >= 5
+
+
+def test_caption_text():
+    v = ViewLabels("s", "v", 12, (Leads("room", "kitchen"), Leads("doorway", "hallway")), ("red table", "blue sofa"))
+    assert v.caption() == "This way leads to the kitchen and a doorway to the hallway. I can see a red table and a blue sofa."
+    assert v.where_text() == "To the kitchen and a doorway to the hallway."
+    assert ViewLabels("s", "v", 12, (Leads("stairs", ""),), ()).objects_text() == "I see no furniture."
+
+
+def test_pretraining_is_deterministic_and_learns(tiny_world, tmp_path):
+    from safetensors.torch import load_file
+
+    from pipeline.tiny_pretrain import PretrainConfig, pretrain_tiny
+
+    cfg = PretrainConfig(steps=12, batch_size=8, lr=2e-3, warmup_steps=2, eval_views=8, max_views=48, split="val_unseen")
+    runs = [pretrain_tiny(cfg, tiny_world, tmp_path / f"run{i}", echo=lambda *_: None) for i in range(2)]
+    a, b = (load_file(tmp_path / f"run{i}" / "model.safetensors") for i in range(2))
+    assert a.keys() == b.keys() and all(bool((a[k] == b[k]).all()) for k in a)
+    assert runs[0]["final_loss"] == runs[1]["final_loss"] < 12.0  # from ~16 at the random init
+    vlm = FrozenVLM.load(tmp_path / "run0")  # a normal backbone dir: NavGPT-2's tokens are already in it
+    assert vlm.new_token_ids == [] and vlm.placeholder_id == vlm.tokenizer.convert_tokens_to_ids("<image>")
+
+
+@pytest.mark.slow
+def test_shipped_tiny_describes_unseen_houses(tiny_world):
+    """The shipped `tiny` names where a view leads on a world generated with another size (new houses); the
+    random one cannot."""
+    from pipeline.tiny_pretrain import caption_scores, describe, render_views
+
+    lab = DemoLabeller(tiny_world)
+    labels = lab.split_labels("val_unseen")
+    labels = [labels[i] for i in np.random.default_rng(0).choice(len(labels), 48, replace=False)]
+    scores = {}
+    for name in ("tiny", "tiny-random"):
+        vlm = FrozenVLM.load(resolve_backbone(name))
+        scores[name] = caption_scores(describe(vlm, render_views(lab, labels, vlm)), labels)
+    assert scores["tiny"]["destination_acc"] >= 50.0, scores
+    assert scores["tiny-random"]["destination_acc"] <= 5.0, scores
