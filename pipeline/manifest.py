@@ -51,7 +51,10 @@ def stage1_base(backbone_dir: str | Path) -> Path | None:
     ref = meta.get("base", {}).get("path") if isinstance(meta, dict) and isinstance(meta.get("base"), dict) else None
     if not isinstance(ref, str):
         raise InputError(meta_path, "expected the base backbone's directory", field="base.path")
-    return Path(ref) if Path(ref).is_absolute() else REPO_ROOT / ref
+    base = Path(ref) if Path(ref).is_absolute() else REPO_ROOT / ref
+    if not (base / "config.json").is_file():
+        raise InputError(meta_path, f"base backbone {base} not found (no config.json)", field="base.path")
+    return base
 
 
 def backbone_fingerprint(backbone_dir: str | Path, name: str) -> dict[str, Any]:

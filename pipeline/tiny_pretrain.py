@@ -9,7 +9,13 @@ model learns, with the LLM's own language-modelling loss, three instruction-foll
 - where does this direction lead: "To the kitchen.";
 - which objects are visible: "I can see a red table." / "I see no furniture."
 Targets come from `pipeline.demo.captions` (the renderer's own ray caster), views from the training houses only, so
-val_unseen stays unseen. Same data, seed and thread count -> the same weights (no dropout, fixed sample order).
+val_unseen stays unseen.
+
+A fourth task gives the LLM the demo's language of reasoning, as the public FlanT5 brings its English: text only,
+the stage-1 prompt of a training-house NavGPT-Instruct record with every image slot left empty, target its
+`llm_thought`. Without images the LLM can only learn the wording and what the instruction and the headings tell;
+which room each candidate leads to is in the views, which it gets only through the Q-former - what stage 1 has to
+learn. Same data, seed and thread count -> the same weights (no dropout, fixed sample order).
 """
 
 from __future__ import annotations
@@ -37,7 +43,8 @@ QUESTIONS = ("", "Where does this direction lead?", "What objects can you see?")
 @dataclass(frozen=True)
 class PretrainConfig:
     steps: int = 800
-    batch_size: int = 32
+    batch_size: int = 32  # views per step
+    text_batch_size: int = 8  # text-only reasoning records per step (0: no reasoning text)
     lr: float = 1e-3
     warmup_steps: int = 50
     weight_decay: float = 0.05
@@ -64,19 +71,19 @@ def task_text(lab: ViewLabels, task: int) -> tuple[str, str, str]:
 
 
 def render_views(labeller: DemoLabeller, labels: list[ViewLabels], vlm) -> torch.Tensor:
-    """Preprocessed pixels of the labelled views, float16 [n, 3, 224, 224] (rendered once, viewpoint by viewpoint)."""
+    """Preprocessed pixels of the labelled views (any order), float16 [n, 3, 224, 224]; rendered once per view."""
     from pipeline.extract_units import make_source
 
     source = make_source("demo", labeller.data.root)
+    rows: dict[tuple[str, str], dict[int, list[int]]] = {}
+    for i, lab in enumerate(labels):
+        rows.setdefault((lab.scan, lab.viewpoint), {}).setdefault(lab.view_index, []).append(i)
     out = torch.empty(len(labels), 3, 224, 224, dtype=torch.float16)
-    i = 0
-    while i < len(labels):
-        j = i
-        while j < len(labels) and labels[j][:2] == labels[i][:2]:
-            j += 1
-        batch = source.load(labels[i].scan, labels[i].viewpoint, [lab.view_index for lab in labels[i:j]])
-        out[i:j] = vlm.preprocess(list(batch.pixels)).to(torch.float16)
-        i = j
+    for (scan, vp), by_view in rows.items():
+        views = sorted(by_view)
+        px = vlm.preprocess(list(source.load(scan, vp, views).pixels)).to(torch.float16)
+        for k, v in enumerate(views):
+            out[by_view[v]] = px[k]
     return out
 
 
@@ -96,6 +103,16 @@ def caption_scores(texts: list[str], labels: list[ViewLabels]) -> dict[str, floa
     n = max(len(texts), 1)
     return {"destination_acc": 100 * where_ok / n, "object_recall": 100 * hit / max(truth, 1),
             "object_precision": 100 * hit / max(named, 1)}  # fmt: skip
+
+
+def _training_thoughts(data_dir: Path, labeller: DemoLabeller, cfg: PretrainConfig) -> list[tuple[str, str]]:
+    """(stage-1 prompt with empty image slots, thought) of the NavGPT-Instruct train records of the training houses."""
+    from pipeline.navgpt_instruct import read_stage1_records
+
+    houses = {ep.scan for ep in labeller.data.episodes(cfg.split)}
+    recs = read_stage1_records(data_dir / "annotations" / "NavGPT_train.json", labeller.data.has_scan)
+    return [(prompts.stage1_prompt(r.instruction, r.rel_headings_rad(), placeholder="", n_query=1), r.thought)
+            for r in recs if r.scan in houses]  # fmt: skip
 
 
 def describe(vlm, pixels: torch.Tensor, batch: int = 64) -> list[str]:
@@ -124,10 +141,11 @@ def pretrain_tiny(cfg: PretrainConfig, data_dir: str | Path, out_dir: str | Path
     held = [held[i] for i in sorted(rng.choice(len(held), size=min(cfg.eval_views, len(held)), replace=False))]
     if cfg.max_views:
         labels = [labels[i] for i in sorted(rng.choice(len(labels), size=min(cfg.max_views, len(labels)), replace=False))]
+    thoughts = _training_thoughts(data_dir, labeller, cfg) if cfg.text_batch_size else []
     vlm = vlm_mod.FrozenVLM.from_preset(base)
     pixels, held_px = render_views(labeller, labels, vlm), render_views(labeller, held, vlm)
     t_data = time.perf_counter() - t0
-    echo(f"{len(labels)} training views ({cfg.split}), {len(held)} held-out views ({cfg.eval_split}); "
+    echo(f"{len(labels)} training views ({cfg.split}), {len(thoughts)} reasoning texts, {len(held)} held-out views ({cfg.eval_split}); "
          f"rendered in {t_data:.0f} s")  # fmt: skip
     before = caption_scores(describe(vlm, held_px), held)
 
@@ -145,6 +163,9 @@ def pretrain_tiny(cfg: PretrainConfig, data_dir: str | Path, out_dir: str | Path
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
             toks = vlm.encode_images(pixels[torch.as_tensor(idx)].float(), list(qtext))
             loss = vlm.lm_loss(prompt, toks, target)
+            if thoughts:
+                pick = rng.integers(len(thoughts), size=cfg.text_batch_size)
+                loss = loss + vlm.lm_loss([thoughts[i][0] for i in pick], None, [thoughts[i][1] for i in pick])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -159,8 +180,10 @@ def pretrain_tiny(cfg: PretrainConfig, data_dir: str | Path, out_dir: str | Path
     summary = {
         "recipe": asdict(cfg),
         "base": base,
-        "data": {"world": str(data_dir), "train_views": len(labels), "held_out_views": len(held)},
-        "final_loss": float(np.mean(losses[-100:])),
+        "data": {"world": str(data_dir), "train_views": len(labels), "reasoning_texts": len(thoughts),
+                 "held_out_views": len(held)},  # fmt: skip
+        "first_loss": losses[0],
+        "final_loss": float(np.mean(losses[-max(1, min(100, cfg.steps // 4)) :])),
         "held_out_before": before,
         "held_out_after": after,
         "seconds": {"render": round(t_data, 1), "train": round(t_train, 1)},

@@ -409,8 +409,6 @@ class FrozenVLM:
         base_hash = meta["base"].get("weights_hash")
         if not isinstance(base_hash, str):
             raise InputError(path / STAGE1_FILE, "expected the sha256 of the base's weights", field="base.weights_hash")
-        if not (base_dir / "config.json").is_file():
-            raise InputError(path / STAGE1_FILE, f"base backbone {base_dir} not found (field 'base.path')")
         found = weights_digest(base_dir)
         if found != base_hash:
             raise InputError(path / STAGE1_FILE, f"base backbone {base_dir} has other weights than the ones tuned "

@@ -2,6 +2,7 @@
 base and that extraction accepts, runs repeat, and the data is validated."""
 
 import json
+import re
 import shutil
 
 import pytest
@@ -104,11 +105,49 @@ def test_record_targets_follow_the_demo_paths(tiny_world):
     assert all(t in {vp for vp, _, _ in r.candidates} for r, t in zip(recs, targets, strict=True))
 
 
-def test_cli_refuses_a_data_dir_without_navgpt_records(tiny_world, tmp_path):
+def _no_train_file(data, tmp):
+    (data / "annotations" / "NavGPT_train.json").unlink()
+    return ["tune-qformer", "--backbone", "tiny-random"], "NavGPT_train.json", "no NavGPT-Instruct file"
+
+
+def _bad_view_id(data, tmp):
+    path = data / "annotations" / "NavGPT_train.json"
+    recs = json.loads(path.read_text())
+    vp = next(iter(recs[3]["candidate"]))
+    recs[3]["candidate"][vp]["viewID"] = 40
+    path.write_text(json.dumps(recs))
+    return ["tune-qformer", "--backbone", "tiny-random"], "NavGPT_train.json", rf"record 3: field 'candidate.{vp}.viewID'"
+
+
+def _unknown_backbone(data, tmp):
+    return ["tune-qformer", "--backbone", "flan-t5-xl"], "backbones.json", "unknown backbone"
+
+
+def _bad_preset(data, tmp):
+    (tmp / "p.json").write_text(json.dumps({"epochs": 1, "lr_max": 1}))
+    return ["tune-qformer", "--preset", str(tmp / "p.json")], "p.json", "unknown"
+
+
+def _not_a_demo_world(data, tmp):
+    shutil.rmtree(data / "world")
+    return ["pretrain-tiny"], "world", "not a demo world"
+
+
+def _stage1_base_gone(data, tmp):
+    (tmp / "s1").mkdir()
+    (tmp / "s1" / STAGE1_FILE).write_text(json.dumps({"base": {"path": str(tmp / "gone"), "weights_hash": "0" * 64}}))
+    return ["extract", "--split", "val_unseen", "--store", str(tmp / "s.zarr"), "--backbone", str(tmp / "s1")], STAGE1_FILE, "not found"
+
+
+@pytest.mark.parametrize("make", [_no_train_file, _bad_view_id, _unknown_backbone, _bad_preset, _not_a_demo_world, _stage1_base_gone])
+def test_cli_bad_input_is_one_line_exit_2(make, tiny_world, tmp_path):
     data = tmp_path / "data"
     shutil.copytree(tiny_world, data)
-    (data / "annotations" / "NavGPT_train.json").unlink()
-    r = CliRunner().invoke(app, ["tune-qformer", "--data-dir", str(data), "--out", str(tmp_path / "o"),
-                                 "--backbone", "tiny-random"])  # fmt: skip
-    assert r.exit_code == 2 and "NavGPT_train.json" in r.output and "Traceback" not in r.output
-    assert len(r.output.strip().splitlines()) == 1 and not (tmp_path / "o").exists()
+    args, bad, keyword = make(data, tmp_path)
+    out = tmp_path / "o"
+    args = [*args, "--data-dir", str(data)] + (["--out", str(out)] if args[0] != "extract" else [])
+    r = CliRunner().invoke(app, args)
+    lines = r.stderr.strip().splitlines()
+    assert r.exit_code == 2 and "Traceback" not in r.output, r.output
+    assert len(lines) == 1 and bad in lines[0] and re.search(keyword, lines[0]), lines
+    assert not out.exists() and not (tmp_path / "s.zarr").exists()

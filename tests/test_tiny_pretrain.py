@@ -42,8 +42,10 @@ def test_object_in_front_is_labelled(tiny_world):
                 if vp["room"] != o["room"] or not 1.0 < math.hypot(dx, dy) < 3.0 or min(o["size"][:2]) < 0.6:
                     continue
                 view = round((math.atan2(dx, dy) % (2 * math.pi)) / (math.pi / 6)) % 12 + 12
-                if o["center"][2] - o["size"][2] / 2 > 1.2:  # wall-mounted high: may leave the view
-                    continue
+                top, bottom = o["center"][2] + o["size"][2] / 2, o["center"][2] - o["size"][2] / 2
+                d = math.hypot(dx, dy)
+                if (vp["position"][2] - top) / d > math.tan(math.radians(25)) or (bottom - vp["position"][2]) / d > 0.4:
+                    continue  # below or above the 60-deg vertical field of view
                 assert f"{o['colour']} {o['type']}" in lab.objects_in_view(scan, vp["id"], view), (scan, vp["id"], o)
                 found += 1
     assert found >= 5
@@ -65,7 +67,7 @@ def test_pretraining_is_deterministic_and_learns(tiny_world, tmp_path):
     runs = [pretrain_tiny(cfg, tiny_world, tmp_path / f"run{i}", echo=lambda *_: None) for i in range(2)]
     a, b = (load_file(tmp_path / f"run{i}" / "model.safetensors") for i in range(2))
     assert a.keys() == b.keys() and all(bool((a[k] == b[k]).all()) for k in a)
-    assert runs[0]["final_loss"] == runs[1]["final_loss"] < 12.0  # from ~16 at the random init
+    assert runs[0]["final_loss"] == runs[1]["final_loss"] < 0.8 * runs[0]["first_loss"]
     vlm = FrozenVLM.load(tmp_path / "run0")  # a normal backbone dir: NavGPT-2's tokens are already in it
     assert vlm.new_token_ids == [] and vlm.placeholder_id == vlm.tokenizer.convert_tokens_to_ids("<image>")
 
