@@ -56,6 +56,7 @@ class Stage1Config:
     val_limit: int = 0  # validation records generated per epoch (0 = all)
     val_beams: int = 1  # greedy validation decoding (official evaluates with its generation defaults)
     val_max_new_tokens: int = 256
+    val_repetition_penalty: float = 1.5  # official generation default; a 1k-token BPE (tiny) reads better at 1.0
     grounding_weight: float = 1.0  # selection score = BLEU-4 + weight * decision grounding (%), when available
     seed: int = 0
     bf16: bool = True
@@ -67,7 +68,7 @@ class Stage1Config:
                 raise InputError("tune config", f"expected a positive int, got {v!r}", field=name)
         if self.batch_size % self.micro_batch:
             raise InputError("tune config", f"batch_size {self.batch_size} is not a multiple of micro_batch {self.micro_batch}", field="batch_size")
-        for name in ("lr", "warmup_start_lr", "weight_decay", "grounding_weight"):
+        for name in ("lr", "warmup_start_lr", "weight_decay", "grounding_weight", "val_repetition_penalty"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0 or (name == "lr" and v == 0):
                 raise InputError("tune config", f"expected a non-negative number, got {v!r}", field=name)
@@ -132,7 +133,8 @@ def batch_loss(vlm, recs: list[Stage1Record], feats: ViewFeatures) -> torch.Tens
     return vlm.lm_loss(ps, tokens, [r.thought for r in recs])
 
 
-def generate(vlm, recs: list[Stage1Record], feats: ViewFeatures, beams: int, max_new: int, batch: int = 16) -> list[str]:
+def generate(vlm, recs: list[Stage1Record], feats: ViewFeatures, beams: int, max_new: int, penalty: float = 1.5,
+             batch: int = 16) -> list[str]:  # fmt: skip
     out = []
     for i in range(0, len(recs), batch):
         chunk = recs[i : i + batch]
@@ -143,7 +145,7 @@ def generate(vlm, recs: list[Stage1Record], feats: ViewFeatures, beams: int, max
             fs.append(f)
             qtexts += [rec.instruction] * len(f)
         tokens = vlm.image_tokens(None, qtexts, vit_features=torch.cat(fs).float())
-        out += vlm.generate_many(ps, tokens, num_beams=beams, repetition_penalty=1.5, max_new_tokens=max_new)
+        out += vlm.generate_many(ps, tokens, num_beams=beams, repetition_penalty=penalty, max_new_tokens=max_new)
     return out
 
 
@@ -239,7 +241,7 @@ def tune_qformer(cfg: Stage1Config, data_dir: str | Path, backbone: str, out_dir
     t0 = time.perf_counter()
 
     def validate() -> dict:
-        texts = generate(vlm, val, feats, cfg.val_beams, cfg.val_max_new_tokens)
+        texts = generate(vlm, val, feats, cfg.val_beams, cfg.val_max_new_tokens, cfg.val_repetition_penalty)
         score = {"bleu4": bleu4(texts, [r.thought for r in val])}
         g = grounding_scores(data_dir, val, texts, targets)
         if g is not None:

@@ -50,6 +50,7 @@ class PolicyConfig:
     graph_layers: int = 4  # cross-modal GASA layers (num_x_layers)
     ffn: int = 3072  # feed-forward width (intermediate_size)
     dropout: float = 0.1  # hidden and attention-probability dropout (hidden_dropout_prob)
+    feat_dropout: float = 0.4  # dropout on the view latents in training (DUET `--feat_dropout 0.4`, `drop_env`)
     step_table: int = 100  # rows of the node step embedding (NavGPT-2 nn.Embedding(100, H))
     n_query: int = 32  # latent tokens per view (Q-former queries), merged by a learned 1x1 Conv1d
     ablation: str = "full"  # "full" | "no-policy": Table 5 "w/o policy model" (NavGPT-2 single_action_head)
@@ -67,8 +68,9 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.pano_layers must be an int >= 0, got {self.pano_layers!r}")
         if self.hidden % self.heads:
             raise ValueError(f"PolicyConfig.hidden={self.hidden} is not a multiple of heads={self.heads}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"PolicyConfig.dropout must be in [0, 1), got {self.dropout!r}")
+        for name in ("dropout", "feat_dropout"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"PolicyConfig.{name} must be in [0, 1), got {getattr(self, name)!r}")
         if self.ablation not in ABLATIONS:
             raise ValueError(f"PolicyConfig.ablation must be one of {ABLATIONS}, got {self.ablation!r}")
         if self.attention not in ATTENTION_KERNELS:
@@ -149,6 +151,7 @@ class GASAPolicy(nn.Module):
         )
         self.pano_final_norm = nn.LayerNorm(h, eps=LN_EPS) if cfg.n_pano_layers else None
         self.drop = nn.Dropout(cfg.dropout)
+        self.feat_drop = nn.Dropout(cfg.feat_dropout)
 
         # instruction: keys/values of every cross-attention layer from d_llm, stacked into one Linear
         x_layers = cfg.n_instruction_layers
@@ -203,7 +206,7 @@ class GASAPolicy(nn.Module):
                 f"encode_panorama: view_latents {tuple(views.shape)}, want [B, C, {self.cfg.n_query}, {self.d_llm}]"
             )
         real = mask.reshape(-1).nonzero().squeeze(1)  # [n] flat indices of real candidates
-        tokens = self.view_norm(self.view_proj(views.reshape(b * c, q, d)[real]))  # [n, Q, H]: no padded views
+        tokens = self.view_norm(self.view_proj(self.feat_drop(views.reshape(b * c, q, d)[real])))  # [n, Q, H]
         merged = self.token_merge(tokens).squeeze(1)  # [n, H]
         x = merged.new_zeros(b * c, merged.shape[-1]).index_copy(0, real, merged).view(b, c, -1)  # [B, C, H]
         x = self.img_norm(self.img_linear(x))

@@ -26,7 +26,7 @@ from cli import app
 from pipeline.synthetic_store import write_random_store
 
 SPLITS = ["train", "val_seen", "val_unseen"]
-TINY_POLICY = {"hidden": 32, "heads": 2, "ffn": 64, "pano_layers": 1, "graph_layers": 2, "dropout": 0.0}
+TINY_POLICY = {"hidden": 32, "heads": 2, "ffn": 64, "pano_layers": 1, "graph_layers": 2, "dropout": 0.0, "feat_dropout": 0.0}
 TINY = {"iterations": 2, "batch_size": 2, "lr": 1e-3, "eval_every": 2, "eval_limit": 2, "eval_batch_size": 4,
         "policy": TINY_POLICY}  # fmt: skip
 

@@ -11,7 +11,7 @@ from policy.model import PolicyConfig
 from policy.train import train_policy
 from policy.train_config import TrainConfig
 
-TINY = PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2, dropout=0.0)
+TINY = PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2, dropout=0.0, feat_dropout=0.0)
 FILES = ("last.safetensors", "best.safetensors", "last.opt.pt", "metrics.jsonl")
 
 

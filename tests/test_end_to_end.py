@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from cli import app
 
 TINY_POLICY = {"iterations": 4, "batch_size": 4, "lr": 1e-3, "eval_every": 2, "eval_batch_size": 8, "eval_limit": 8,
-               "policy": {"hidden": 32, "heads": 2, "ffn": 64, "pano_layers": 1, "graph_layers": 2, "dropout": 0.0}}  # fmt: skip
+               "policy": {"hidden": 32, "heads": 2, "ffn": 64, "pano_layers": 1, "graph_layers": 2, "dropout": 0.0, "feat_dropout": 0.0}}  # fmt: skip
 
 
 def _ok(*args: str) -> str:

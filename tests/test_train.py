@@ -123,7 +123,7 @@ def test_chunked_backward_gives_the_gradients_of_the_whole_loss(grid_dir, store,
     data, latents = DataDir(grid_dir), LatentStore(store)
     env = NavEnv(data, latents)
     torch.manual_seed(0)
-    model = GASAPolicy(PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2, dropout=0.0), 16).train()
+    model = GASAPolicy(PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2, dropout=0.0, feat_dropout=0.0), 16).train()
     cfg = TrainConfig(policy=model.cfg, bf16=False, mode="bc" if mode == "bc" else "bc+dagger", official_loss=mode == "official")
     batches = (data.episodes("train")[:5], data.episodes("train")[5:10])
     torch.manual_seed(7)

@@ -28,7 +28,7 @@ pytestmark = pytest.mark.slow
 
 PRESET = {"iterations": 12, "batch_size": 2, "lr": 1e-3, "eval_every": 4, "eval_limit": 2, "eval_batch_size": 4,
           "threads": 1, "seed": 3,
-          "policy": {"hidden": 32, "heads": 2, "ffn": 64, "pano_layers": 1, "graph_layers": 2, "dropout": 0.0}}  # fmt: skip
+          "policy": {"hidden": 32, "heads": 2, "ffn": 64, "pano_layers": 1, "graph_layers": 2, "dropout": 0.0, "feat_dropout": 0.0}}  # fmt: skip
 RUN_FILES = ("last.safetensors", "last.opt.pt", "best.safetensors", "metrics.jsonl", "config.json")
 
 _BOOT = r"""
