@@ -248,20 +248,23 @@ def reason(
 @app.command("pretrain-tiny")
 @_cli
 def pretrain_tiny(
-    data_dir: DataDirOpt = DEMO_DIR,
     out: Annotated[Path, typer.Option(help="backbone dir to write (the shipped one: pipeline/weights/tiny)")] = Path(
         "pipeline/weights/tiny"
     ),
-    steps: Annotated[int, typer.Option(help="optimizer steps")] = 800,
+    eval_data_dir: Annotated[
+        Path | None, typer.Option(help="demo world whose val_unseen views score the captions (e.g. demo)")
+    ] = None,
+    steps: Annotated[int, typer.Option(help="optimizer steps")] = 600,
+    world_seed: Annotated[int, typer.Option(help="seed of the separate demo world learnt from")] = 1000,
     seed: Annotated[int, typer.Option(help="sample order seed")] = 0,
 ) -> None:
-    """Pre-train the tiny InstructBLIP (all of it) on the demo world's training houses: the demo's stand-in for the
-    public checkpoint, shipped as the `tiny` preset."""
+    """Pre-train the tiny InstructBLIP (all of it) on a separate demo world: the demo's stand-in for the public
+    checkpoint, shipped as the `tiny` preset."""
     from pipeline.tiny_pretrain import PretrainConfig, pretrain_tiny
 
     if steps < 1:
         raise InputError("--steps", f"expected >= 1, got {steps}")
-    pretrain_tiny(PretrainConfig(steps=steps, seed=seed), data_dir, out, echo=typer.echo)
+    pretrain_tiny(PretrainConfig(steps=steps, seed=seed, world_seed=world_seed), out, eval_data_dir, echo=typer.echo)
 
 
 @app.command("tune-qformer")

@@ -8,11 +8,14 @@ model learns, with the LLM's own language-modelling loss, three instruction-foll
   in which the store's view latents are taken): "This way leads to the kitchen. I can see a red table.";
 - where does this direction lead: "To the kitchen.";
 - which objects are visible: "I can see a red table." / "I see no furniture."
-Targets come from `pipeline.demo.captions` (the renderer's own ray caster), views from the training houses only, so
-val_unseen stays unseen.
+Targets come from `pipeline.demo.captions` (the renderer's own ray caster). The views are those of a *separate*
+demo world (seed 1000 by default, generated into a temporary dir), so every house of the default demo world -
+train, val_seen and val_unseen alike - is as new to the VLM as Matterport3D is to the public InstructBLIP; a VLM
+pre-trained on the policy's own training houses would give it clean latents there and noisier ones on unseen
+houses (we measured that: val_seen SR up, val_unseen SR down).
 
 A fourth task gives the LLM the demo's language of reasoning, as the public FlanT5 brings its English: text only,
-the stage-1 prompt of a training-house NavGPT-Instruct record with every image slot left empty, target its
+the stage-1 prompt of a NavGPT-Instruct record of that separate world with every image slot left empty, target its
 `llm_thought`. Without images the LLM can only learn the wording and what the instruction and the headings tell;
 which room each candidate leads to is in the views, which it gets only through the Q-former - what stage 1 has to
 learn. Same data, seed and thread count -> the same weights (no dropout, fixed sample order).
@@ -42,7 +45,7 @@ QUESTIONS = ("", "Where does this direction lead?", "What objects can you see?")
 
 @dataclass(frozen=True)
 class PretrainConfig:
-    steps: int = 800
+    steps: int = 600
     batch_size: int = 32  # views per step
     text_batch_size: int = 8  # text-only reasoning records per step (0: no reasoning text)
     lr: float = 1e-3
@@ -50,8 +53,9 @@ class PretrainConfig:
     weight_decay: float = 0.05
     grad_clip: float = 1.0
     seed: int = 0
-    split: str = "train"  # the houses whose views are learnt
-    eval_split: str = "val_unseen"  # caption accuracy measured on these (unseen) houses
+    world_seed: int = 1000  # the separate demo world learnt from (the default demo world is seed 0)
+    world_size: str = "default"  # its size: default | tiny
+    eval_split: str = "val_unseen"  # caption accuracy measured on this split of the --eval-data-dir world
     eval_views: int = 256
     max_views: int = 0  # training views kept (0 = all; a seeded subset, for tests)
     bf16: bool = True  # autocast (AMX); weights stay float32
@@ -105,14 +109,12 @@ def caption_scores(texts: list[str], labels: list[ViewLabels]) -> dict[str, floa
             "object_precision": 100 * hit / max(named, 1)}  # fmt: skip
 
 
-def _training_thoughts(data_dir: Path, labeller: DemoLabeller, cfg: PretrainConfig) -> list[tuple[str, str]]:
-    """(stage-1 prompt with empty image slots, thought) of the NavGPT-Instruct train records of the training houses."""
+def _reasoning_texts(world: Path) -> list[tuple[str, str]]:
+    """(stage-1 prompt with empty image slots, thought) of every NavGPT-Instruct record of the pre-training world."""
     from pipeline.navgpt_instruct import read_stage1_records
 
-    houses = {ep.scan for ep in labeller.data.episodes(cfg.split)}
-    recs = read_stage1_records(data_dir / "annotations" / "NavGPT_train.json", labeller.data.has_scan)
-    return [(prompts.stage1_prompt(r.instruction, r.rel_headings_rad(), placeholder="", n_query=1), r.thought)
-            for r in recs if r.scan in houses]  # fmt: skip
+    recs = [r for name in ("NavGPT_train.json", "NavGPT_val.json") for r in read_stage1_records(world / "annotations" / name)]
+    return [(prompts.stage1_prompt(r.instruction, r.rel_headings_rad(), placeholder="", n_query=1), r.thought) for r in recs]
 
 
 def describe(vlm, pixels: torch.Tensor, batch: int = 64) -> list[str]:
@@ -126,28 +128,41 @@ def describe(vlm, pixels: torch.Tensor, batch: int = 64) -> list[str]:
     return out
 
 
-def pretrain_tiny(cfg: PretrainConfig, data_dir: str | Path, out_dir: str | Path, base: str = "tiny-random",
+def pretrain_tiny(cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | Path | None = None, base: str = "tiny-random",
                   echo=print) -> dict:  # fmt: skip
-    """Pre-train `base` on the demo world at `data_dir`; write the frozen result to `out_dir` (a backbone dir)."""
-    from pipeline import vlm as vlm_mod
+    """Pre-train `base` on a separate demo world (`cfg.world_seed`); score captions of `eval_dir`'s
+    `cfg.eval_split` views before and after; write the frozen result to `out_dir` (a backbone dir)."""
+    import tempfile
 
-    data_dir, out_dir = Path(data_dir), Path(out_dir)
-    if not (data_dir / "world").is_dir():
-        raise InputError(data_dir / "world", "not a demo world (pre-training needs the world files: navgpt2 demo-world)")
+    from pipeline import vlm as vlm_mod
+    from pipeline.demo import generate_world
+
+    out_dir = Path(out_dir)
+    if eval_dir is not None and not (Path(eval_dir) / "world").is_dir():
+        raise InputError(Path(eval_dir) / "world", "not a demo world (captions are scored on demo-world views)")
     t0 = time.perf_counter()
-    labeller = DemoLabeller(data_dir)
-    labels, held = labeller.split_labels(cfg.split), labeller.split_labels(cfg.eval_split)
-    rng = np.random.default_rng(cfg.seed)
-    held = [held[i] for i in sorted(rng.choice(len(held), size=min(cfg.eval_views, len(held)), replace=False))]
-    if cfg.max_views:
-        labels = [labels[i] for i in sorted(rng.choice(len(labels), size=min(cfg.max_views, len(labels)), replace=False))]
-    thoughts = _training_thoughts(data_dir, labeller, cfg) if cfg.text_batch_size else []
     vlm = vlm_mod.FrozenVLM.from_preset(base)
-    pixels, held_px = render_views(labeller, labels, vlm), render_views(labeller, held, vlm)
+    rng = np.random.default_rng(cfg.seed)
+    with tempfile.TemporaryDirectory(prefix="navgpt2-pretrain-world-") as tmp:
+        world = Path(tmp) / "world"
+        generate_world(world, seed=cfg.world_seed, size=cfg.world_size)
+        labeller = DemoLabeller(world)
+        labels = [lab for scan in labeller.data.scans() for vp in labeller.data.graph(scan).viewpoints
+                  for lab in labeller.view_labels(scan, vp)]  # fmt: skip
+        if cfg.max_views:
+            labels = [labels[i] for i in sorted(rng.choice(len(labels), size=min(cfg.max_views, len(labels)), replace=False))]
+        thoughts = _reasoning_texts(world) if cfg.text_batch_size else []
+        pixels = render_views(labeller, labels, vlm)
+    held, held_px = [], None
+    if eval_dir is not None:
+        held_lab = DemoLabeller(eval_dir)
+        held = held_lab.split_labels(cfg.eval_split)
+        held = [held[i] for i in sorted(rng.choice(len(held), size=min(cfg.eval_views, len(held)), replace=False))]
+        held_px = render_views(held_lab, held, vlm)
     t_data = time.perf_counter() - t0
-    echo(f"{len(labels)} training views ({cfg.split}), {len(thoughts)} reasoning texts, {len(held)} held-out views ({cfg.eval_split}); "
-         f"rendered in {t_data:.0f} s")  # fmt: skip
-    before = caption_scores(describe(vlm, held_px), held)
+    echo(f"{len(labels)} views and {len(thoughts)} reasoning texts of the world of seed {cfg.world_seed}; "
+         f"{len(held)} held-out views; prepared in {t_data:.0f} s")  # fmt: skip
+    before = caption_scores(describe(vlm, held_px), held) if held else None
 
     model = vlm.model
     torch.manual_seed(cfg.seed)
@@ -176,19 +191,19 @@ def pretrain_tiny(cfg: PretrainConfig, data_dir: str | Path, out_dir: str | Path
             echo(f"step {step + 1}/{cfg.steps}  loss {np.mean(losses[-100:]):.3f}  {rate:.0f} samples/s")
     t_train = time.perf_counter() - t1
     model.eval().requires_grad_(False)
-    after = caption_scores(describe(vlm, held_px), held)
+    after = caption_scores(describe(vlm, held_px), held) if held else None
     summary = {
         "recipe": asdict(cfg),
         "base": base,
-        "data": {"world": str(data_dir), "train_views": len(labels), "reasoning_texts": len(thoughts),
-                 "held_out_views": len(held)},  # fmt: skip
+        "data": {"world": f"demo world, seed {cfg.world_seed}, size {cfg.world_size}", "train_views": len(labels),
+                 "reasoning_texts": len(thoughts), "held_out": f"{len(held)} views of {eval_dir} {cfg.eval_split}"},  # fmt: skip
         "first_loss": losses[0],
         "final_loss": float(np.mean(losses[-max(1, min(100, cfg.steps // 4)) :])),
         "held_out_before": before,
         "held_out_after": after,
         "seconds": {"render": round(t_data, 1), "train": round(t_train, 1)},
         "threads": torch.get_num_threads(),
-        "command": f"navgpt2 pretrain-tiny --data-dir {data_dir} --out {out_dir}",
+        "command": f"navgpt2 pretrain-tiny --out {out_dir}" + (f" --eval-data-dir {eval_dir}" if eval_dir else ""),
     }
     vlm.save(out_dir, extra={"pretrain": summary})
     echo(json.dumps({"held_out_before": before, "held_out_after": after}))

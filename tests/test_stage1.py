@@ -130,7 +130,7 @@ def _bad_preset(data, tmp):
 
 def _not_a_demo_world(data, tmp):
     shutil.rmtree(data / "world")
-    return ["pretrain-tiny"], "world", "not a demo world"
+    return ["pretrain-tiny", "--eval-data-dir", str(data)], "world", "not a demo world"
 
 
 def _stage1_base_gone(data, tmp):
@@ -145,7 +145,7 @@ def test_cli_bad_input_is_one_line_exit_2(make, tiny_world, tmp_path):
     shutil.copytree(tiny_world, data)
     args, bad, keyword = make(data, tmp_path)
     out = tmp_path / "o"
-    args = [*args, "--data-dir", str(data)] + (["--out", str(out)] if args[0] != "extract" else [])
+    args = [*args] + (["--data-dir", str(data)] if args[0] != "pretrain-tiny" else []) + (["--out", str(out)] if args[0] != "extract" else [])
     r = CliRunner().invoke(app, args)
     lines = r.stderr.strip().splitlines()
     assert r.exit_code == 2 and "Traceback" not in r.output, r.output

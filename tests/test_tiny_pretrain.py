@@ -63,8 +63,9 @@ def test_pretraining_is_deterministic_and_learns(tiny_world, tmp_path):
 
     from pipeline.tiny_pretrain import PretrainConfig, pretrain_tiny
 
-    cfg = PretrainConfig(steps=12, batch_size=8, lr=2e-3, warmup_steps=2, eval_views=8, max_views=48, split="val_unseen")
-    runs = [pretrain_tiny(cfg, tiny_world, tmp_path / f"run{i}", echo=lambda *_: None) for i in range(2)]
+    cfg = PretrainConfig(steps=12, batch_size=8, text_batch_size=2, lr=2e-3, warmup_steps=2, eval_views=8, max_views=48,
+                         world_seed=5, world_size="tiny")  # fmt: skip
+    runs = [pretrain_tiny(cfg, tmp_path / f"run{i}", tiny_world, echo=lambda *_: None) for i in range(2)]
     a, b = (load_file(tmp_path / f"run{i}" / "model.safetensors") for i in range(2))
     assert a.keys() == b.keys() and all(bool((a[k] == b[k]).all()) for k in a)
     assert runs[0]["final_loss"] == runs[1]["final_loss"] < 0.8 * runs[0]["first_loss"]
