@@ -151,3 +151,28 @@ def test_cli_bad_input_is_one_line_exit_2(make, tiny_world, tmp_path):
     assert r.exit_code == 2 and "Traceback" not in r.output, r.output
     assert len(lines) == 1 and bad in lines[0] and re.search(keyword, lines[0]), lines
     assert not out.exists() and not (tmp_path / "s.zarr").exists()
+
+
+@pytest.mark.parametrize("family", ["t5", "llama"])
+def test_lm_loss_is_the_mean_target_token_cross_entropy(family, tmp_path, tiny_backbone):
+    """FlanT5: encoder prompt, decoder labels; Vicuna: one causal sequence with the prompt masked out."""
+    from pipeline.vlm import build_tiny_backbone
+
+    path = tiny_backbone if family == "t5" else build_tiny_backbone(tmp_path / "llama", seed=0, family="llama")
+    vlm = FrozenVLM.load(path)
+    prompt, target = "walk to the sofa", "I see a sofa."
+    loss = vlm.lm_loss([prompt], None, [target])
+    tok, lm = vlm.tokenizer, vlm.model.language_model
+    with torch.no_grad():
+        if family == "t5":
+            p = tok([prompt], return_tensors="pt")["input_ids"]
+            t = tok([target], return_tensors="pt")["input_ids"]  # ends with </s>
+            dec = torch.cat([torch.zeros(1, 1, dtype=torch.long), t[:, :-1]], 1)  # decoder start id 0
+            logits = lm(input_ids=p, decoder_input_ids=dec).logits[0]
+            want = torch.nn.functional.cross_entropy(logits, t[0])
+        else:
+            p = tok(prompt)["input_ids"]
+            t = tok(target, add_special_tokens=False)["input_ids"] + [tok.eos_token_id]
+            logits = lm(input_ids=torch.tensor([p + t])).logits[0]
+            want = torch.nn.functional.cross_entropy(logits[len(p) - 1 : -1], torch.tensor(t))
+    assert float(loss) == pytest.approx(float(want), rel=1e-4)
