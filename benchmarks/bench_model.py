@@ -6,7 +6,7 @@ PolicyConfig (H = 768). Prints, in fp32 and under torch.autocast("cpu", dtype=to
 - "step": one decision trained on its own, like the official measurement (501 ms fp32 / 373 ms bf16 on this
   machine): encode_instruction + encode_panorama + score_nodes + cross-entropy, backward, grad-norm clip 40,
   AdamW (fused). The split into forward / backward / optimizer is printed too.
-- "episode": what training actually runs: encode_instruction once, --steps decisions, one backward, one
+- "episode": one episode trained step by step: encode_instruction once, --steps decisions, one backward, one
   clip + AdamW. Episodes/s = B / time. The official figure for the same episode is estimated from its
   per-step numbers as steps * (step - optimizer) + optimizer, optimizer = 165 ms (issue 5).
 - "eval step": greedy forward of one decision without gradients (model.eval()).
@@ -130,19 +130,28 @@ def bench_config(attention: str, dtype: str, repeats: int, steps: int) -> dict[s
         logits = model.score_nodes(graph, model.encode_instruction(instr))
         return F.cross_entropy(logits, g_s["target"], reduction="sum") / B
 
-    def episode_batched() -> None:  # a teacher-forcing (BC) rollout: the trajectory needs no model call
-        opt.zero_grad(set_to_none=True)
+    def bc_backward() -> None:  # a teacher-forcing (BC) rollout: the trajectory needs no model call
         with autocast():
             loss = batched_loss()
         loss.backward()
-        optimizer_step()
 
-    def episode_dagger() -> None:  # a sampled (DAgger) rollout: `steps` no-grad decisions, then the batched pass
+    def dagger_backward() -> None:  # a sampled (DAgger) rollout: `steps` no-grad decisions, then the batched pass
         with torch.no_grad(), autocast():
             memory = model.encode_instruction(instr)
             for _ in range(steps):
                 decision_loss(model, memory, pano, g)
-        episode_batched()
+        bc_backward()
+
+    def episode_batched() -> None:  # BC alone, with its optimizer step
+        opt.zero_grad(set_to_none=True)
+        bc_backward()
+        optimizer_step()
+
+    def iteration() -> None:  # policy/train.py: BC + DAgger backward, then ONE clip + AdamW
+        opt.zero_grad(set_to_none=True)
+        bc_backward()
+        dagger_backward()
+        optimizer_step()
 
     def eval_step() -> None:
         with torch.no_grad(), autocast():
@@ -154,7 +163,7 @@ def bench_config(attention: str, dtype: str, repeats: int, steps: int) -> dict[s
     opt_ms = timed(optimizer_step, repeats)
     episode_ms = timed(episode, max(3, repeats // 3))
     batched_ms = timed(episode_batched, max(3, repeats // 3))
-    dagger_ms = timed(episode_dagger, max(3, repeats // 3))
+    iteration_ms = timed(iteration, max(3, repeats // 3))
     model.eval()
     eval_ms = timed(eval_step, repeats)
     with torch.no_grad(), autocast():
@@ -172,8 +181,7 @@ def bench_config(attention: str, dtype: str, repeats: int, steps: int) -> dict[s
         "clip_adamw_ms": opt_ms,
         "episode_ms": episode_ms,
         "episode_batched_bc_ms": batched_ms,
-        "episode_batched_dagger_ms": dagger_ms,
-        "iteration_ms": batched_ms + dagger_ms,  # one BC + one DAgger rollout of B episodes each
+        "iteration_ms": iteration_ms,  # one BC + one DAgger rollout of B episodes each, one optimizer step
         "eval_step_ms": eval_ms,
         "eval_step_cached_instruction_ms": eval_ms_no_instr,
     }
@@ -218,12 +226,16 @@ def run(attentions: list[str], repeats: int, steps: int) -> dict[str, object]:
             fwd_gflops = fwd_flops / r["forward_ms"] / 1e6
             train_gflops = 3 * fwd_flops / (r["forward_ms"] + r["backward_ms"]) / 1e6
             official_episode = steps * (OFFICIAL_MS[dtype] - OFFICIAL_OPT_MS) + OFFICIAL_OPT_MS
+            # the official iteration: teacher + sampled rollout, one step per decision (forward + backward), one
+            # AdamW; against its fp32 figure too (its best-known setting is fp32 + autocast-free code)
+            official_iteration = {k: 2 * steps * (v - OFFICIAL_OPT_MS) + OFFICIAL_OPT_MS for k, v in OFFICIAL_MS.items()}
             r |= {
                 "forward_gflops_per_s": fwd_gflops,
                 "train_gflops_per_s_3x": train_gflops,
                 "episodes_per_s": B / r["episode_ms"] * 1e3,
                 "train_episodes_per_s": 2 * B / r["iteration_ms"] * 1e3,
-                "speedup_train_episodes_vs_official_est": official_episode / (r["iteration_ms"] / 2),
+                "speedup_train_episodes_vs_official_est": official_iteration[dtype] / r["iteration_ms"],
+                "speedup_train_episodes_vs_official_fp32_est": official_iteration["fp32"] / r["iteration_ms"],
                 "speedup_step_vs_official": OFFICIAL_MS[dtype] / r["step_ms"],
                 "speedup_episode_vs_official_est": official_episode / r["episode_ms"],
             }
@@ -240,10 +252,12 @@ def run(attentions: list[str], repeats: int, steps: int) -> dict[str, object]:
                 f"x{r['speedup_episode_vs_official_est']:.2f}"
             )
             print(
-                f"  training as it runs (batched loss pass): BC rollout {r['episode_batched_bc_ms']:.1f} ms, DAgger "
-                f"rollout {r['episode_batched_dagger_ms']:.1f} ms -> {r['train_episodes_per_s']:.1f} episodes/s; "
-                f"official est. {B / official_episode * 1e3:.2f} episodes/s -> "
-                f"x{r['speedup_train_episodes_vs_official_est']:.2f}"
+                f"  training as it runs (batched loss pass): BC rollout + step {r['episode_batched_bc_ms']:.1f} ms; "
+                f"iteration (BC + DAgger rollouts, one step) {r['iteration_ms']:.1f} ms -> "
+                f"{r['train_episodes_per_s']:.1f} episodes/s; "
+                f"official est. {2 * B / official_iteration[dtype] * 1e3:.2f} episodes/s ({dtype}) -> "
+                f"x{r['speedup_train_episodes_vs_official_est']:.2f}; vs official fp32 "
+                f"x{r['speedup_train_episodes_vs_official_fp32_est']:.2f}"
             )
             print(
                 f"  eval step {r['eval_step_ms']:.1f} ms ({r['eval_step_cached_instruction_ms']:.1f} ms with "

@@ -31,11 +31,15 @@ from policy.batch import LOC_DIM, GraphBatch, InstructionBatch, LocalBatch, Pano
 from policy.layers import (
     LN_EPS,
     ClsHead,
+    Dropout,
     GraphLayer,
+    Packing,
     PanoLayer,
     bert_init,
     graph_attention_bias,
     key_padding_bias,
+    packed,
+    padded,
 )
 
 ABLATIONS = ("full", "no-policy")
@@ -150,8 +154,8 @@ class GASAPolicy(nn.Module):
             PanoLayer(h, cfg.heads, cfg.ffn, cfg.dropout, kernel) for _ in range(cfg.n_pano_layers)
         )
         self.pano_final_norm = nn.LayerNorm(h, eps=LN_EPS) if cfg.n_pano_layers else None
-        self.drop = nn.Dropout(cfg.dropout)
-        self.feat_drop = nn.Dropout(cfg.feat_dropout)
+        self.drop = Dropout(cfg.dropout)
+        self.feat_drop = Dropout(cfg.feat_dropout)
 
         # instruction: keys/values of every cross-attention layer from d_llm, stacked into one Linear
         x_layers = cfg.n_instruction_layers
@@ -207,7 +211,10 @@ class GASAPolicy(nn.Module):
             )
         real = mask.reshape(-1).nonzero().squeeze(1)  # [n] flat indices of real candidates
         tokens = self.view_norm(self.view_proj(self.feat_drop(views.reshape(b * c, q, d)[real])))  # [n, Q, H]
-        merged = self.token_merge(tokens).squeeze(1)  # [n, H]
+        # the 1x1 Conv1d over the Q tokens as a [1, Q] x [n, Q, H] matmul: the same function, but mkldnn's conv
+        # re-lays out the [n, Q, 1, H] input and its backward was ~5% of a training step
+        w, bias = self.token_merge.weight.view(1, q), self.token_merge.bias
+        merged = (torch.matmul(w.to(tokens.dtype), tokens).squeeze(-2) + bias.to(tokens.dtype))  # [n, H]
         x = merged.new_zeros(b * c, merged.shape[-1]).index_copy(0, real, merged).view(b, c, -1)  # [B, C, H]
         x = self.img_norm(self.img_linear(x))
         if self.use_loc:
@@ -235,12 +242,19 @@ class GASAPolicy(nn.Module):
             + self.pos_norm(self.pos_linear(graph.pos_features))
         )
         self_bias = graph_attention_bias(graph.distances_m, graph.node_mask, self.sprel)  # [B, 1, N, N]
+        # token-wise ops on the real nodes only (padding to the largest map was up to 2/3 of the rows)
+        packing = Packing.of(graph.node_mask)
+        episode_packing = packing.regroup(memory.bias.shape[0]) if packing is not None else None
+        x = packed(x, packing)
         n_global = self.cfg.n_graph_layers
         for i, layer in enumerate(self.graph_layers):
             kv = (memory.keys[i], memory.values[i]) if self.cfg.cross_attention else None
-            x = layer(x, kv, memory.bias, self_bias)
-        logits = self.head(x).float()  # [B, N]
+            x = layer(x, kv, memory.bias, self_bias, packing, episode_packing)
+        logits = self.head(x).float()  # [B, N], or [T] packed
+        if packing is not None:
+            logits = packing.pad(logits[:, None]).squeeze(-1)  # padding logits 0, masked below
         if local is not None:
+            x = padded(x, packing)
             logits = self._fuse_local(logits, x[:, 0], graph, memory, local, n_global)
         return logits.masked_fill(~graph.action_mask, float("-inf"))
 

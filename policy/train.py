@@ -7,6 +7,7 @@ Each iteration (DUET / NavGPT-2 `train` with feedback "sample" and ml_weight 0.2
    `official_loss` keeps only L_DAgger, as the official code (it assigns the loss instead of adding; its
    teacher rollout still runs, here without gradients, so the RNG stream is the same); mode "bc" uses L_BC only;
 3. step: one backward, grad-norm clip, AdamW.
+The first `bc_warmup` iterations (default 0, as the official run) use step 1's teacher rollout and L_BC only.
 With an augmentation file each iteration then repeats 1-3 on augmentation batches (1:1 mixing, as DUET's
 alternating train/aug environments). Every `eval_every` iterations: greedy evaluation of `eval_splits`,
 last/best checkpoints, one line of metrics.jsonl and learning_curve.png.
@@ -276,6 +277,9 @@ def train_policy(cfg: TrainConfig, store: Path, data_dir: Path, out: Path, resum
     last_loss, final_metrics = float("nan"), {}
     bar, task = _progress(progress, cfg.iterations, start)
     rollouts = 1 if cfg.mode == "bc" else 2
+    # BC warm-up: sampled rollouts of a random policy wander for max_steps and teach it to stop late; teacher
+    # forcing first gives DAgger a policy whose mistakes are worth correcting (batch numbering is unchanged)
+    warm = cfg.replace(mode="bc", official_loss=False)
     with bar:
         for it in range(start + 1, cfg.iterations + 1):
             t0 = time.perf_counter()
@@ -285,7 +289,7 @@ def train_policy(cfg: TrainConfig, store: Path, data_dir: Path, out: Path, resum
                 ks = [(it - 1) * rollouts + r for r in range(rollouts)]
                 bs = [[pool[i] for i in batch_at(len(pool), cfg.batch_size, k, cfg.seed, stream)] for k in ks]
                 opt.zero_grad(set_to_none=True)
-                last_loss, n = iteration_backward(model, env, (bs[0], bs[-1]), cfg)
+                last_loss, n = iteration_backward(model, env, (bs[0], bs[-1]), warm if it <= cfg.bc_warmup else cfg)
                 apply_gradients(model, opt, cfg.grad_clip)
                 episodes += n
                 loop["loss_sum"] += last_loss

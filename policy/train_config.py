@@ -28,6 +28,7 @@ class TrainConfig:
     grad_clip: float = 40.0  # max global grad norm (official: 40)
     bc_weight: float = 0.2  # lambda in lambda * L_BC + L_DAgger (official ml_weight 0.2)
     mode: str = "bc+dagger"  # "bc+dagger" | "bc" (teacher forcing only, for the ablation)
+    bc_warmup: int = 0  # first iterations trained with BC only before `mode` applies (0 = official: none)
     official_loss: bool = False  # True: the loss is only L_DAgger, as the official code (assigns, not adds)
     max_steps: int = 15  # decisions per episode (max_action_len)
     eval_every: int = 2_500  # iterations between evaluations + checkpoints (official: 2500)
@@ -50,7 +51,7 @@ class TrainConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise InputError("train config", f"expected a positive int, got {v!r}", field=name)
-        for name in ("eval_limit", "threads", "seed"):
+        for name in ("eval_limit", "threads", "seed", "bc_warmup"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise InputError("train config", f"expected an int >= 0, got {v!r}", field=name)

@@ -134,3 +134,34 @@ def test_batched_loss_pass_equals_the_sequential_decisions(world):
     res = rollout(model, NavEnv(data, store), eps, "argmax", with_loss=True, bf16=False)
     assert len(res.log) == res.decisions > len(eps)
     assert res.loss.item() == pytest.approx(sum(res.log.inline_ce), rel=1e-4)
+
+
+def test_dropout_keeps_the_expected_share_scaled_and_is_seeded():
+    from policy.layers import dropout
+
+    x = torch.ones(200_000)
+    torch.manual_seed(3)
+    a = dropout(x, 0.4)
+    kept = a != 0
+    assert abs(kept.float().mean().item() - 0.6) < 0.005
+    assert torch.allclose(a[kept], torch.full((int(kept.sum()),), 1 / 0.6))
+    torch.manual_seed(3)
+    assert torch.equal(dropout(x, 0.4), a)  # torch's seed fixes the mask
+    assert not torch.equal(dropout(x, 0.4), a)  # and the stream moves on
+    assert dropout(x, 0.4, training=False) is x and dropout(x, 0.0) is x
+    g = torch.ones(1000, requires_grad=True)
+    dropout(g, 0.5).sum().backward()
+    assert set(g.grad.unique().tolist()) <= {0.0, 2.0}
+
+
+def test_dropout_in_bf16_scales_like_fp32():
+    from policy.layers import dropout
+
+    x = torch.ones(50_000, dtype=torch.bfloat16)
+    torch.manual_seed(0)
+    a = dropout(x, 0.1)
+    torch.manual_seed(0)
+    b = dropout(x.float(), 0.1)
+    assert a.dtype == torch.bfloat16
+    assert torch.equal(a != 0, b != 0)  # same mask for the same seed
+    assert torch.allclose(a.float(), b, rtol=1e-2)

@@ -136,3 +136,23 @@ def test_chunked_backward_gives_the_gradients_of_the_whole_loss(grid_dir, store,
     assert value == pytest.approx(whole.item(), rel=1e-5)
     for p, g in zip(model.parameters(), want, strict=True):
         torch.testing.assert_close(p.grad, g, rtol=1e-4, atol=1e-6)
+
+
+def test_bc_warmup_runs_teacher_rollouts_only_then_the_mode(grid_dir, store, tmp_path, monkeypatch):
+    import policy.train as train_mod
+
+    feedbacks: list[str] = []
+    real = train_mod.rollout
+
+    def spy(model, env, episodes, feedback, **kw):
+        feedbacks.append(feedback)
+        return real(model, env, episodes, feedback, **kw)
+
+    monkeypatch.setattr(train_mod, "rollout", spy)
+    cfg = TrainConfig(iterations=3, batch_size=2, eval_every=3, eval_limit=1, bc_warmup=2, policy=TINY)
+    summary = train_policy(cfg, store, grid_dir, tmp_path / "run", progress=False)
+    # iterations 1-2: one teacher rollout each (2 episodes); iteration 3: teacher + sample (4 episodes)
+    assert feedbacks[:4] == ["teacher", "teacher", "teacher", "sample"]
+    assert summary.train_episodes_per_s > 0
+    with pytest.raises(InputError, match="bc_warmup"):
+        TrainConfig(bc_warmup=-1)
