@@ -21,7 +21,15 @@ def main() -> None:
     from pipeline.datadir import DataDir
     from pipeline.extract_units import make_source
     from pipeline.navgpt_instruct import read_stage1_records
-    from pipeline.stage1 import VAL_FILES, ViewFeatures, bleu4, find_records_file, generate, grounding_scores, record_targets
+    from pipeline.stage1 import (
+        VAL_FILES,
+        ViewFeatures,
+        bleu4,
+        find_records_file,
+        generate,
+        grounding_scores,
+        record_targets,
+    )
     from pipeline.vlm import FrozenVLM, resolve_backbone
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
