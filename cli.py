@@ -154,6 +154,9 @@ def train_policy(
         float | None, typer.Option(help="override: fraction of train episodes kept")
     ] = None,
     seed: Annotated[int | None, typer.Option(help="override: seed")] = None,
+    init_from: Annotated[
+        Path | None, typer.Option(help="start from this checkpoint's weights (e.g. BC+DAgger after BC)")
+    ] = None,
     resume: Annotated[bool, typer.Option(help="continue the run in --out from its last checkpoint")] = False,
 ) -> None:
     """Train the GASA graph policy with BC + DAgger on the cached latents."""
@@ -162,7 +165,8 @@ def train_policy(
 
     cfg = TrainConfig.from_json(preset, iterations=iterations, batch_size=batch_size, lr=lr, eval_every=eval_every,
                                 mode=mode, bc_warmup=bc_warmup, official_loss=official_loss or None, blind=blind or None,
-                                aug_path=str(aug) if aug else None, train_fraction=train_fraction, seed=seed,
+                                aug_path=str(aug) if aug else None, init_from=str(init_from) if init_from else None,
+                                train_fraction=train_fraction, seed=seed,
                                 policy={"ablation": ablation} if ablation else None)  # fmt: skip
     typer.echo(run(cfg, store, data_dir, out, resume=resume).table())
 

@@ -6,7 +6,9 @@ map_nav_src/models/NavGPT_model.py, ops.py) in structure and numerics: BERT post
 pre-LN layers with a final LayerNorm for the panorama encoder (`create_transformer_encoder(...,
 normalize_before=True)`). Deliberate deviations, all for speed and none changing the function computed:
 Q/K/V are one fused Linear; masked keys get a large finite negative bias instead of DUET's -10000 (exact
-zeros after softmax, and no NaN for a fully padded row).
+zeros after softmax, and no NaN for a fully padded row); attention runs in fp32 even under bf16 autocast; graph
+layers skip padded nodes in their token-wise ops (`Packing`); dropout draws its masks from numpy (`dropout`:
+same distribution, other random numbers than torch's).
 """
 
 from __future__ import annotations

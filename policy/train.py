@@ -18,6 +18,7 @@ RNG states, so `resume=True` reproduces an uninterrupted run bit for bit.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import logging
@@ -237,6 +238,18 @@ def _resume(run_dir: Path, cfg: TrainConfig, latents: LatentStore, model: GASAPo
     return {**state["loop"], "iteration": it}
 
 
+def _init_weights(model: GASAPolicy, cfg: TrainConfig, latents: LatentStore) -> None:
+    """Start from another run's weights (optimizer state fresh): same store and architecture, or one clear line."""
+    path = Path(cfg.init_from)
+    tensors, meta = read_weights(path)
+    check_store(path, meta, latents)
+    mine, theirs = dataclasses.asdict(cfg.policy), dataclasses.asdict(meta.train.policy)
+    diff = sorted(k for k, v in mine.items() if theirs[k] != v and k not in ("dropout", "feat_dropout", "attention"))
+    if diff:
+        raise InputError(path, f"has another policy architecture ({', '.join(diff)}); init_from needs the same one", field="policy")
+    model.load_state_dict(tensors)
+
+
 def _new_run_dir(out: Path, latents: LatentStore) -> None:
     """Create `out` for a fresh run; refuse one inside the store (the store's files must never change)."""
     o, s = out.resolve(), latents.path.resolve()
@@ -270,6 +283,8 @@ def train_policy(cfg: TrainConfig, store: Path, data_dir: Path, out: Path, resum
     else:  # with resume=True and no training state yet (killed before the first checkpoint): start over
         if not resume and ((out / LAST).exists() or (out / OPT).exists()):
             raise InputError(out, "already holds a training run; pass resume=True to continue it or choose a new directory")
+        if cfg.init_from:
+            _init_weights(model, cfg, latents)
         _new_run_dir(out, latents)
         loop = {"iteration": 0, "best": -math.inf, "best_iteration": 0, "best_metrics": {}, "loss_sum": 0.0, "loss_n": 0}
     write_config(out, cfg, latents)

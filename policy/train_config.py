@@ -40,6 +40,7 @@ class TrainConfig:
     train_split: str = "train"  # annotation split trained on
     train_fraction: float = 1.0  # fraction of train episodes kept (paper's data-efficiency table), by seed
     aug_path: str | None = None  # augmentation file (PREVALENT format), mixed 1:1 with train batches
+    init_from: str | None = None  # policy checkpoint whose weights start the run (fine-tuning, e.g. DAgger after BC)
     blind: bool = False  # zero every view latent, train and eval (the "blind" baseline)
     seed: int = 0  # seeds weights, episode order, dropout and sampling
     bf16: bool = True  # bf16 autocast for matmuls (fp32 master weights); AMX makes it ~7x faster on CPU

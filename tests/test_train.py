@@ -156,3 +156,22 @@ def test_bc_warmup_runs_teacher_rollouts_only_then_the_mode(grid_dir, store, tmp
     assert summary.train_episodes_per_s > 0
     with pytest.raises(InputError, match="bc_warmup"):
         TrainConfig(bc_warmup=-1)
+
+
+def test_init_from_starts_from_another_runs_weights(grid_dir, store, tmp_path):
+    from policy.checkpoint import read_weights
+
+    base = TrainConfig(iterations=2, batch_size=2, eval_every=2, eval_limit=1, mode="bc", policy=TINY)
+    train_policy(base, store, grid_dir, tmp_path / "bc", progress=False)
+    start, _ = read_weights(tmp_path / "bc" / "last.safetensors")
+    tune = TrainConfig(iterations=1, batch_size=2, eval_every=1, eval_limit=1, lr=1e-12, policy=TINY,
+                       init_from=str(tmp_path / "bc" / "last.safetensors"))  # fmt: skip
+    train_policy(tune, store, grid_dir, tmp_path / "dagger", progress=False)
+    after, meta = read_weights(tmp_path / "dagger" / "last.safetensors")
+    assert meta.train.init_from == str(tmp_path / "bc" / "last.safetensors")
+    for name, w in start.items():  # lr 1e-12: one step leaves the initial weights
+        torch.testing.assert_close(after[name], w, rtol=0, atol=1e-6)
+    other = tune.replace(policy={"hidden": 16, "heads": 2})
+    with pytest.raises(InputError, match="architecture.*hidden"):
+        train_policy(other, store, grid_dir, tmp_path / "bad", progress=False)
+    assert not (tmp_path / "bad").exists()  # refused before the run directory is made
