@@ -28,7 +28,7 @@ MASKED = -1e9  # additive bias of a padded key: exp() underflows to exactly 0 in
 def dropout(x: Tensor, p: float, training: bool = True) -> Tensor:
     """Inverted dropout, the distribution of `F.dropout` (keep probability 1 - p, quantised to 1/65536).
 
-    Why not F.dropout: torch's CPU `bernoulli_` draws ~15x slower than numpy's PCG64 fills 16-bit integers, and
+    Why not F.dropout: torch's CPU `bernoulli_` draws ~13x slower than numpy's PCG64 fills 16-bit integers, and
     the feature dropout on the view latents ([decisions, candidates, 32, d_llm], 12.6M values per XL batch) made
     it the largest single op of a training step. The numpy generator is seeded from torch's RNG (one int64
     per call), so `torch.manual_seed` and a checkpoint's torch RNG state still fix every mask.

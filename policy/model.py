@@ -211,10 +211,10 @@ class GASAPolicy(nn.Module):
             )
         real = mask.reshape(-1).nonzero().squeeze(1)  # [n] flat indices of real candidates
         tokens = self.view_norm(self.view_proj(self.feat_drop(views.reshape(b * c, q, d)[real])))  # [n, Q, H]
-        # the 1x1 Conv1d over the Q tokens as a [1, Q] x [n, Q, H] matmul: the same function, but mkldnn's conv
-        # re-lays out the [n, Q, 1, H] input and its backward was ~5% of a training step
+        # the 1x1 Conv1d over the Q tokens as a [1, Q] x [n, Q, H] matmul: the same function, without mkldnn's
+        # re-layout of the [n, Q, 1, H] input and its convolution backward (3% of a profiled XL step)
         w, bias = self.token_merge.weight.view(1, q), self.token_merge.bias
-        merged = (torch.matmul(w.to(tokens.dtype), tokens).squeeze(-2) + bias.to(tokens.dtype))  # [n, H]
+        merged = torch.matmul(w.to(tokens.dtype), tokens).squeeze(-2) + bias.to(tokens.dtype)  # [n, H]
         x = merged.new_zeros(b * c, merged.shape[-1]).index_copy(0, real, merged).view(b, c, -1)  # [B, C, H]
         x = self.img_norm(self.img_linear(x))
         if self.use_loc:
