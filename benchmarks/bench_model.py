@@ -227,7 +227,7 @@ def run(attentions: list[str], repeats: int, steps: int) -> dict[str, object]:
             train_gflops = 3 * fwd_flops / (r["forward_ms"] + r["backward_ms"]) / 1e6
             official_episode = steps * (OFFICIAL_MS[dtype] - OFFICIAL_OPT_MS) + OFFICIAL_OPT_MS
             # the official iteration: teacher + sampled rollout, one step per decision (forward + backward), one
-            # AdamW; against its fp32 figure too (its best-known setting is fp32 + autocast-free code)
+            # AdamW; against its fp32 figure too (the figure issue 5's x5 target is stated against)
             official_iteration = {k: 2 * steps * (v - OFFICIAL_OPT_MS) + OFFICIAL_OPT_MS for k, v in OFFICIAL_MS.items()}
             r |= {
                 "forward_gflops_per_s": fwd_gflops,
