@@ -284,7 +284,11 @@ def decisions_loss(model: GASAPolicy, env: NavEnv, episodes: list[Episode], log:
         flat = cand.reshape(n_dec * c, h)
         nodes = flat.new_zeros(n_dec * k, h)
         if tgt:
-            nodes = nodes.index_add(0, torch.tensor(tgt), flat[torch.tensor(src)] * torch.tensor(w)[:, None])
+            # index_select, not flat[src]: a candidate feeds several nodes, and the backward of advanced indexing
+            # with repeated indices (index_put accumulate) adds in thread order on CPU, so same-seed runs drifted
+            # apart; index_select's backward (index_add) is deterministic
+            gathered = flat.index_select(0, torch.tensor(src)) * torch.tensor(w)[:, None]
+            nodes = nodes.index_add(0, torch.tensor(tgt), gathered)
         embeds = torch.cat([nodes.new_zeros(n_dec, 1, h), nodes.view(n_dec, k, h)], dim=1)
         graph = GraphBatch(embeds, torch.from_numpy(step_ids), torch.from_numpy(pos), torch.from_numpy(node_mask),
                            torch.from_numpy(action_mask), torch.from_numpy(dists))  # fmt: skip

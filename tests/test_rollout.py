@@ -136,6 +136,30 @@ def test_batched_loss_pass_equals_the_sequential_decisions(world):
     assert res.loss.item() == pytest.approx(sum(res.log.inline_ce), rel=1e-4)
 
 
+def _backward_ops(t: torch.Tensor) -> set[str]:
+    seen, todo, names = set(), [t.grad_fn], set()
+    while todo:
+        fn = todo.pop()
+        if fn is None or fn in seen:
+            continue
+        seen.add(fn)
+        names.add(type(fn).__name__)
+        todo.extend(f for f, _ in fn.next_functions)
+    return names
+
+
+def test_loss_pass_has_no_thread_order_dependent_backward(world):
+    """Advanced indexing with repeated indices backpropagates through index_put(accumulate=True), which on CPU adds
+    in thread order: with 2+ threads same-seed training drifted apart after a few iterations. The loss pass must
+    gather with index_select (whose backward, index_add, is deterministic on CPU)."""
+    data, store, model = world
+    eps = data.episodes("train")[:6]
+    loss = rollout(model.train(), NavEnv(data, store), eps, "teacher", bf16=False).loss
+    ops = _backward_ops(loss)
+    assert "IndexSelectBackward0" in ops  # the node-embedding gather is in the graph
+    assert not {op for op in ops if op.startswith(("IndexBackward", "IndexPutBackward"))}, ops
+
+
 def test_dropout_keeps_the_expected_share_scaled_and_is_seeded():
     from policy.layers import dropout
 
