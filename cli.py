@@ -146,6 +146,9 @@ def train_policy(
     eval_every: Annotated[int | None, typer.Option(help="override: iterations between evaluations")] = None,
     mode: Annotated[str | None, typer.Option(help="override: bc+dagger | bc")] = None,
     bc_warmup: Annotated[int | None, typer.Option(help="override: first iterations with BC only")] = None,
+    dagger_feedback: Annotated[
+        str | None, typer.Option(help="override: sample | expl_sample (DUET: greedy + random, ends on STOP)")
+    ] = None,
     ablation: Annotated[str | None, typer.Option(help="override: full | no-policy (paper Tab. 5)")] = None,
     official_loss: Annotated[bool, typer.Option(help="only L_DAgger, as the official code")] = False,
     blind: Annotated[bool, typer.Option(help="zero every view latent (vision-free control)")] = False,
@@ -164,7 +167,7 @@ def train_policy(
     from policy.train_config import TrainConfig
 
     cfg = TrainConfig.from_json(preset, iterations=iterations, batch_size=batch_size, lr=lr, eval_every=eval_every,
-                                mode=mode, bc_warmup=bc_warmup, official_loss=official_loss or None, blind=blind or None,
+                                mode=mode, bc_warmup=bc_warmup, dagger_feedback=dagger_feedback, official_loss=official_loss or None, blind=blind or None,
                                 aug_path=str(aug) if aug else None, init_from=str(init_from) if init_from else None,
                                 train_fraction=train_fraction, seed=seed,
                                 policy={"ablation": ablation} if ablation else None)  # fmt: skip

@@ -5,11 +5,13 @@ of `encode_panorama` + `score_nodes` over every episode still running. The feedb
 
 - "teacher": take the expert action (behaviour cloning along the ground truth);
 - "sample": sample from the policy (DAgger: the expert label is still the loss target);
+- "expl_sample": DUET's exploration DAgger: greedy, but a uniformly random allowed action (STOP included) with
+  probability 1 - `expl_max_ratio`;
 - "argmax": greedy evaluation.
 
-Training rollouts ("teacher", "sample") end when the agent stands at the goal (DUET: `a_t_stop` is "at the goal",
-not the predicted STOP; a sampled STOP elsewhere is a step without moving). Evaluation ends on the predicted
-STOP. Every episode also ends when no unvisited node is left or after `max_steps` decisions. An evaluation
+"teacher" and "sample" rollouts end when the agent stands at the goal (DUET: `a_t_stop` is "at the goal", not
+the predicted STOP; a sampled STOP elsewhere is a step without moving). "expl_sample" and evaluation end on the
+predicted STOP (DUET tests `feedback in (teacher, sample)` for the goal rule). Every episode also ends when no unvisited node is left or after `max_steps` decisions. An evaluation
 episode then moves to the visited node with the highest stop probability seen during the episode (DUET /
 NavGPT-2 behaviour); training rollouts skip that move, which only changes their unused trajectories.
 
@@ -36,7 +38,7 @@ from policy.batch import LOC_DIM, POSE_DIM, GraphBatch, InstructionBatch, Panora
 from policy.env import EpisodeState, NavEnv, expert_action
 from policy.model import GASAPolicy
 
-FEEDBACKS = ("teacher", "sample", "argmax")
+FEEDBACKS = ("teacher", "sample", "expl_sample", "argmax")
 MAX_STEPS = 15  # DUET / NavGPT-2 max_action_len for R2R
 CAND_BUCKET, NODE_BUCKET, TOKEN_BUCKET = 4, 8, 16  # pad sizes up to multiples: fewer distinct GEMM shapes
 
@@ -175,6 +177,7 @@ def rollout(
     max_steps: int = MAX_STEPS,
     bf16: bool = True,
     with_loss: bool | None = None,
+    expl_max_ratio: float = 0.6,
 ) -> RolloutResult:
     """Run one batch of episodes to the end; see the module docstring. `with_loss` defaults to training modes.
 
@@ -185,7 +188,8 @@ def rollout(
     if feedback not in FEEDBACKS:
         raise ValueError(f"rollout: feedback must be one of {FEEDBACKS}, got {feedback!r}")
     with autocast_context(bf16)():
-        return _rollout(model, env, episodes, feedback, max_steps=max_steps, bf16=bf16, with_loss=with_loss)
+        return _rollout(model, env, episodes, feedback, max_steps=max_steps, bf16=bf16, with_loss=with_loss,
+                        expl_max_ratio=expl_max_ratio)  # fmt: skip
 
 
 class DecisionLog:
@@ -298,10 +302,19 @@ def decisions_loss(model: GASAPolicy, env: NavEnv, episodes: list[Episode], log:
     return (ce * torch.from_numpy(wts)).sum()
 
 
-def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss) -> RolloutResult:
+def _explore(probs: Tensor, action_mask: Tensor, expl_max_ratio: float) -> list[int]:
+    """DUET `expl_sample`: the greedy action, or with probability 1 - expl_max_ratio a uniformly random allowed
+    one. Draws from torch's RNG (seeded by the run) so a rollout stays repeatable."""
+    explore = torch.rand(len(probs)) > expl_max_ratio
+    pick = torch.multinomial(action_mask.float(), 1).squeeze(1)
+    return torch.where(explore, pick, probs.argmax(-1)).tolist()
+
+
+def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl_max_ratio) -> RolloutResult:
     """Collect: step all episodes (the model is called only when it chooses: sample/argmax), logging each
     decision; then, if `with_loss`, recompute the logged decisions' loss in one batched pass."""
     training = feedback != "argmax"
+    goal_stops = feedback in ("teacher", "sample")  # else the predicted STOP ends the episode
     with_loss = training if with_loss is None else with_loss
     dtype = torch.bfloat16 if bf16 else torch.float32
     states = env.reset(episodes)
@@ -382,6 +395,8 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss) -> R
             actions = labels
         elif feedback == "sample":
             actions = torch.multinomial(probs, 1).squeeze(1).tolist()
+        elif feedback == "expl_sample":
+            actions = _explore(probs, graph.action_mask, expl_max_ratio)
         else:
             actions = probs.argmax(-1).tolist()
         for j, st in enumerate(sts):
@@ -391,7 +406,7 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss) -> R
                 st.gmap.stop_prob[st.viewpoint] = float(probs[j, 0])
             a = int(actions[j])
             log.chosen.append(st.gmap.nodes[a - 1] if a > 0 else None)
-            stop = st.viewpoint == st.episode.goal if training else a == 0
+            stop = st.viewpoint == st.episode.goal if goal_stops else a == 0
             if stop or not feats[j][2][1:].any() or t == max_steps - 1:
                 _end(env, st, to_best_stop=not training)
             elif a > 0:

@@ -17,6 +17,7 @@ from pipeline.jsonio import read_json
 from policy.model import PolicyConfig
 
 MODES = ("bc+dagger", "bc")
+DAGGER_FEEDBACKS = ("sample", "expl_sample")
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,11 @@ class TrainConfig:
     mode: str = "bc+dagger"  # "bc+dagger" | "bc" (teacher forcing only, for the ablation)
     bc_warmup: int = 0  # first iterations trained with BC only before `mode` applies (0 = official: none)
     official_loss: bool = False  # True: the loss is only L_DAgger, as the official code (assigns, not adds)
+    # DAgger rollout (DUET `--expl_sample`): "sample" = sample from the policy, stop at the goal (official
+    # default); "expl_sample" = greedy, a uniformly random action with probability 1 - expl_max_ratio, and the
+    # episode ends on the predicted STOP (the test-time state distribution, wrong stops included)
+    dagger_feedback: str = "sample"
+    expl_max_ratio: float = 0.6  # DUET default: explore on 40% of the decisions
     max_steps: int = 15  # decisions per episode (max_action_len)
     eval_every: int = 2_500  # iterations between evaluations + checkpoints (official: 2500)
     eval_splits: tuple[str, ...] = ("val_seen", "val_unseen")  # splits evaluated greedily at each eval
@@ -62,6 +68,10 @@ class TrainConfig:
                 raise InputError("train config", f"expected a {'positive' if name in ('lr', 'grad_clip') else 'non-negative'} number, got {v!r}", field=name)
         if self.mode not in MODES:
             raise InputError("train config", f"expected one of {', '.join(MODES)}, got {self.mode!r}", field="mode")
+        if self.dagger_feedback not in DAGGER_FEEDBACKS:
+            raise InputError("train config", f"expected one of {', '.join(DAGGER_FEEDBACKS)}, got {self.dagger_feedback!r}", field="dagger_feedback")
+        if not isinstance(self.expl_max_ratio, (int, float)) or isinstance(self.expl_max_ratio, bool) or not 0.0 <= self.expl_max_ratio <= 1.0:
+            raise InputError("train config", f"expected a number in [0, 1], got {self.expl_max_ratio!r}", field="expl_max_ratio")
         if not 0.0 < self.train_fraction <= 1.0:
             raise InputError("train config", f"expected a fraction in (0, 1], got {self.train_fraction!r}", field="train_fraction")
         if self.best_split not in self.eval_splits:

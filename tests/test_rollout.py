@@ -127,6 +127,32 @@ def test_sampled_rollout_is_repeatable(world):
     assert np.mean([len(p) for p in runs[0]]) > 1
 
 
+def test_expl_sample_is_greedy_or_uniform_and_ends_on_the_predicted_stop(world):
+    """DUET expl_sample: expl_max_ratio 1 never explores (the greedy decisions of evaluation, without its final
+    move to the best stop node); 0 always picks a uniformly random allowed action; both end on a predicted STOP."""
+    data, store, model = world
+    eps = data.episodes("train")
+    env = NavEnv(data, store)
+    greedy = rollout(model, env, eps, "argmax")
+    torch.manual_seed(0)
+    expl = rollout(model, env, eps, "expl_sample", expl_max_ratio=1.0)
+    assert expl.log.chosen == greedy.log.chosen and expl.log.labels == greedy.log.labels
+    assert expl.loss.item() > 0  # a training mode: the loss pass runs by default
+    runs = []
+    for _ in range(2):
+        torch.manual_seed(4)
+        res = rollout(model, env, eps, "expl_sample", expl_max_ratio=0.0)
+        runs.append(res.log.chosen)
+    assert runs[0] == runs[1]  # seeded by torch's RNG
+    assert runs[0] != greedy.log.chosen
+    # a training rollout that ends on the predicted STOP, wherever it stands (sample/teacher stop at the goal)
+    last = {e: (vp, chosen) for e, vp, chosen in zip(res.log.episode, res.log.viewpoint, res.log.chosen, strict=True)}
+    wrong_stops = [e for e, (vp, chosen) in last.items() if chosen is None and vp != res.states[e].episode.goal]
+    steps = np.bincount(res.log.episode)
+    assert any(steps[e] < 15 for e in wrong_stops)  # not just the max_steps cut-off
+    assert all(res.states[e].viewpoint == last[e][0] for e in wrong_stops)
+
+
 def test_batched_loss_pass_equals_the_sequential_decisions(world):
     """The loss recomputed in one batched pass from the log = the per-step losses of the sequential forward."""
     data, store, model = world

@@ -48,6 +48,10 @@ def test_config_presets_load_and_validate():
         TrainConfig.from_dict({"learning_rate": 1.0})
     with pytest.raises(InputError, match="mode"):
         TrainConfig(mode="rl")
+    with pytest.raises(InputError, match="dagger_feedback"):
+        TrainConfig(dagger_feedback="argmax")
+    with pytest.raises(InputError, match="expl_max_ratio"):
+        TrainConfig(expl_max_ratio=1.5)
 
 
 def test_batches_cover_each_epoch_once():
@@ -116,7 +120,7 @@ def test_augmentation_file_is_mixed_in(grid_dir, tmp_path):
         train_policy(cfg, bare, grid_dir, tmp_path / "run2", progress=False)
 
 
-@pytest.mark.parametrize("mode", ["bc+dagger", "bc", "official"])
+@pytest.mark.parametrize("mode", ["bc+dagger", "bc", "official", "expl_sample"])
 def test_chunked_backward_gives_the_gradients_of_the_whole_loss(grid_dir, store, mode):
     from policy.train import iteration_backward
 
@@ -124,7 +128,8 @@ def test_chunked_backward_gives_the_gradients_of_the_whole_loss(grid_dir, store,
     env = NavEnv(data, latents)
     torch.manual_seed(0)
     model = GASAPolicy(PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2, dropout=0.0, feat_dropout=0.0), 16).train()
-    cfg = TrainConfig(policy=model.cfg, bf16=False, mode="bc" if mode == "bc" else "bc+dagger", official_loss=mode == "official")
+    cfg = TrainConfig(policy=model.cfg, bf16=False, mode="bc" if mode == "bc" else "bc+dagger", official_loss=mode == "official",
+                      dagger_feedback="expl_sample" if mode == "expl_sample" else "sample")  # fmt: skip
     batches = (data.episodes("train")[:5], data.episodes("train")[5:10])
     torch.manual_seed(7)
     whole, _ = iteration_loss(model, env, batches, cfg)
