@@ -150,6 +150,9 @@ def train_policy(
         str | None, typer.Option(help="override: sample | expl_sample (DUET: greedy + random, ends on STOP)")
     ] = None,
     ablation: Annotated[str | None, typer.Option(help="override: full | no-policy (paper Tab. 5)")] = None,
+    dynamic_fusion: Annotated[
+        bool, typer.Option(help="add DUET's local branch + dynamic fusion (the official XL run's fusion)")
+    ] = False,
     official_loss: Annotated[bool, typer.Option(help="only L_DAgger, as the official code")] = False,
     blind: Annotated[bool, typer.Option(help="zero every view latent (vision-free control)")] = False,
     aug: Annotated[Path | None, typer.Option(help="augmentation file (PREVALENT format), mixed 1:1")] = None,
@@ -170,7 +173,8 @@ def train_policy(
                                 mode=mode, bc_warmup=bc_warmup, dagger_feedback=dagger_feedback, official_loss=official_loss or None, blind=blind or None,
                                 aug_path=str(aug) if aug else None, init_from=str(init_from) if init_from else None,
                                 train_fraction=train_fraction, seed=seed,
-                                policy={"ablation": ablation} if ablation else None)  # fmt: skip
+                                policy={k: v for k, v in (("ablation", ablation), ("dynamic_fusion", dynamic_fusion or None))
+                                        if v is not None} or None)  # fmt: skip
     typer.echo(run(cfg, store, data_dir, out, resume=resume).table())
 
 

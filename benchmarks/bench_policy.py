@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import sys
 import time
 from pathlib import Path
@@ -44,6 +45,7 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--iterations", type=int, default=5)
     p.add_argument("--eval-episodes", type=int, default=64)
+    p.add_argument("--eval-batch", type=int, default=None, help="episodes per evaluation rollout (default: --batch)")
     p.add_argument("--fp32", action="store_true", help="no bf16 autocast")
     p.add_argument("--hidden", type=int, default=768, help="policy width (768 = official)")
     p.add_argument("--model", action="store_true", help="also run bench_model at the official shapes")
@@ -81,19 +83,22 @@ def main() -> None:
     train_s = sum(times)
     results["train_episodes_per_s"] = episodes / train_s if train_s else float("nan")
     results["train_ms_per_iteration"] = 1e3 * train_s / len(times) if times else float("nan")
+    # peak so far = training's (the 3 GB target is for training; evaluation at a large batch peaks higher)
+    results["train_peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
     eval_eps = data.episodes("val_unseen")[: args.eval_episodes]
+    eval_batch = args.eval_batch or args.batch
+    results["eval_batch"] = eval_batch
     t0 = time.perf_counter()
-    predict(model, env, eval_eps, batch_size=args.batch, bf16=cfg.bf16)
+    predict(model, env, eval_eps, batch_size=eval_batch, bf16=cfg.bf16)
     results["eval_episodes_per_s"] = len(eval_eps) / (time.perf_counter() - t0)
     results["eval_seconds"] = time.perf_counter() - t0
-    import resource
-
     results["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
     print(
         f"train: {results['train_episodes_per_s']:.1f} episodes/s ({results['train_ms_per_iteration']:.0f} ms per "
         f"iteration of 2 x {args.batch} episodes); eval: {results['eval_episodes_per_s']:.1f} episodes/s "
         f"(width {latents.d_model}, {'bf16' if cfg.bf16 else 'fp32'}, {torch.get_num_threads()} threads); "
-        f"{len(eval_eps)} eval episodes in {results['eval_seconds']:.1f} s; peak RSS {results['peak_rss_gb']:.2f} GB"
+        f"{len(eval_eps)} eval episodes (batch {eval_batch}) in {results['eval_seconds']:.1f} s; peak RSS: training "
+        f"{results['train_peak_rss_gb']:.2f} GB, with evaluation {results['peak_rss_gb']:.2f} GB"
     )
     if args.model:  # the policy alone at the official shapes (all of bench_model's figures, printed there)
         import bench_model

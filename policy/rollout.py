@@ -34,7 +34,15 @@ from torch import Tensor
 from pipeline.annotations import Episode
 from pipeline.candidates import view_heading_elevation
 from pipeline.store import N_QUERY
-from policy.batch import LOC_DIM, POSE_DIM, GraphBatch, InstructionBatch, PanoramaBatch, location_features
+from policy.batch import (
+    LOC_DIM,
+    POSE_DIM,
+    GraphBatch,
+    InstructionBatch,
+    LocalBatch,
+    PanoramaBatch,
+    location_features,
+)
 from policy.env import EpisodeState, NavEnv, expert_action
 from policy.model import GASAPolicy
 
@@ -209,6 +217,7 @@ class DecisionLog:
         self.pos: list[np.ndarray] = []  # [1 + k_s, 14]
         self.action_mask: list[np.ndarray] = []  # [1 + k_s]
         self.dists: list[np.ndarray] = []  # [k_s, k_s]
+        self.cand_node: list[np.ndarray] = []  # [c_s] graph-batch node (1 + map index) of each candidate
         self.recipe: list[list[tuple[int, int, int, float]]] = []  # (node j, decision s', candidate c', weight)
         self.labels: list[int] = []
         self.viewpoint: list[str] = []  # where the agent stood
@@ -224,7 +233,7 @@ class DecisionLog:
         keep = [s for s, e in enumerate(self.episode) if lo <= e < hi]
         new = {s: i for i, s in enumerate(keep)}
         out = DecisionLog()
-        for name in ("cand_rows", "cand_loc", "step_ids", "pos", "action_mask", "dists", "labels"):
+        for name in ("cand_rows", "cand_loc", "step_ids", "pos", "action_mask", "dists", "cand_node", "labels"):
             getattr(out, name).extend(getattr(self, name)[s] for s in keep)
         out.episode = [self.episode[s] - lo for s in keep]
         out.recipe = [[(j, new[s2], c2, w) for j, s2, c2, w in self.recipe[s]] for s in keep]
@@ -264,6 +273,7 @@ def decisions_loss(model: GASAPolicy, env: NavEnv, episodes: list[Episode], log:
     action_mask = node_mask.copy()
     dists = np.zeros((n_dec, 1 + k, 1 + k), np.float32)
     labels = np.zeros(n_dec, np.int64)
+    cand_node = np.zeros((n_dec, c), np.int64)
     wts = np.zeros(n_dec, np.float32)
     tgt, src, w = [], [], []
     for s in range(len(log)):
@@ -274,6 +284,7 @@ def decisions_loss(model: GASAPolicy, env: NavEnv, episodes: list[Episode], log:
         node_mask[z, : nk + 1], action_mask[z, : nk + 1] = True, log.action_mask[s]
         dists[z, 1 : nk + 1, 1 : nk + 1] = log.dists[s]
         labels[z] = log.labels[s]
+        cand_node[z, :nc] = log.cand_node[s]
         wts[z] = 1.0 if weights is None else float(weights[s])
         for j, s2, c2, wt in log.recipe[s]:
             tgt.append(z * k + j)
@@ -297,7 +308,8 @@ def decisions_loss(model: GASAPolicy, env: NavEnv, episodes: list[Episode], log:
         graph = GraphBatch(embeds, torch.from_numpy(step_ids), torch.from_numpy(pos), torch.from_numpy(node_mask),
                            torch.from_numpy(action_mask), torch.from_numpy(dists))  # fmt: skip
         memory = model.encode_instruction(instruction_batch(env, episodes, dtype))
-        logits = model.score_nodes(graph, memory).float()  # [B * G, 1 + K]
+        local = LocalBatch(cand, torch.from_numpy(cmask), torch.from_numpy(cand_node)) if model.cfg.dynamic_fusion else None
+        logits = model.score_nodes(graph, memory, local).float()  # [B * G, 1 + K]
     ce = F.cross_entropy(logits, torch.from_numpy(labels), reduction="none")  # [B * G]
     return (ce * torch.from_numpy(wts)).sum()
 
@@ -356,6 +368,7 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
             log.pos.append(feats[j][1])
             log.action_mask.append(feats[j][2])
             log.dists.append(st.gmap.distances.astype(np.float32))
+            log.cand_node.append(np.array([1 + st.gmap.index[x.viewpoint] for x in cands[j]], dtype=np.int64))
             log.recipe.append([(n, s2, c2, 1.0 / len(src)) for n, src in rec.items() for s2, c2 in src])
             log.labels.append(labels[j])
         decisions += len(run)
@@ -388,7 +401,13 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
                 node_embeds = sums[run_t, :k] / torch.from_numpy(np.maximum(counts[run, :k], 1.0))[..., None]
                 graph = _graph_batch(feats, [st.gmap.distances for st in sts], node_embeds, k)
                 mem = memory if len(run) == b else memory.select(run_t)
-                logits = model.score_nodes(graph, mem).float()  # [b, 1 + k]
+                local = None
+                if model.cfg.dynamic_fusion:
+                    cn = np.zeros(pano.mask.shape, np.int64)
+                    for j in range(len(run)):
+                        cn[j, : len(log.cand_node[s0 + j])] = log.cand_node[s0 + j]
+                    local = LocalBatch(cand_emb, pano.mask, torch.from_numpy(cn))
+                logits = model.score_nodes(graph, mem, local).float()  # [b, 1 + k]
                 probs = logits.softmax(-1)
                 log.inline_ce.extend(F.cross_entropy(logits, torch.tensor(labels), reduction="none").tolist())
         if feedback == "teacher":

@@ -80,8 +80,6 @@ class TrainConfig:
             raise InputError("train config", "official_loss=True keeps only the DAgger term; it needs mode 'bc+dagger'", field="official_loss")
         if not isinstance(self.policy, PolicyConfig):
             raise InputError("train config", f"expected a PolicyConfig, got {type(self.policy).__name__}", field="policy")
-        if self.policy.dynamic_fusion:  # the model has the DUET local branch; the rollouts do not build its batch yet
-            raise InputError("train config", "dynamic_fusion is not supported by the rollouts yet; use the global branch", field="policy.dynamic_fusion")
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -153,13 +155,32 @@ def test_expl_sample_is_greedy_or_uniform_and_ends_on_the_predicted_stop(world):
     assert all(res.states[e].viewpoint == last[e][0] for e in wrong_stops)
 
 
-def test_batched_loss_pass_equals_the_sequential_decisions(world):
-    """The loss recomputed in one batched pass from the log = the per-step losses of the sequential forward."""
+@pytest.mark.parametrize("fusion", [False, True])
+def test_batched_loss_pass_equals_the_sequential_decisions(world, fusion):
+    """The loss recomputed in one batched pass from the log = the per-step losses of the sequential forward,
+    with the DUET local branch (dynamic fusion) too."""
     data, store, model = world
+    if fusion:
+        torch.manual_seed(0)
+        model = GASAPolicy(dataclasses.replace(TINY, dynamic_fusion=True), store.d_model).eval()
     eps = data.episodes("train")[:6]
     res = rollout(model, NavEnv(data, store), eps, "argmax", with_loss=True, bf16=False)
     assert len(res.log) == res.decisions > len(eps)
     assert res.loss.item() == pytest.approx(sum(res.log.inline_ce), rel=1e-4)
+    assert all(len(n) == len(r) and (n > 0).all() for n, r in zip(res.log.cand_node, res.log.cand_rows, strict=True))
+
+
+def test_dynamic_fusion_uses_the_local_branch(world):
+    """With dynamic_fusion the local branch's STOP logit changes the decision logits (it is not a dead flag)."""
+    data, store, _ = world
+    torch.manual_seed(0)
+    model = GASAPolicy(dataclasses.replace(TINY, dynamic_fusion=True), store.d_model).eval()
+    eps = data.episodes("train")[:4]
+    before = rollout(model, NavEnv(data, store), eps, "argmax", with_loss=True, bf16=False).loss.item()
+    with torch.no_grad():
+        model.local_head.net[-1].bias.add_(3.0)
+    after = rollout(model, NavEnv(data, store), eps, "argmax", with_loss=True, bf16=False).loss.item()
+    assert after != pytest.approx(before, rel=1e-3)
 
 
 def _backward_ops(t: torch.Tensor) -> set[str]:

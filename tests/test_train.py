@@ -120,14 +120,16 @@ def test_augmentation_file_is_mixed_in(grid_dir, tmp_path):
         train_policy(cfg, bare, grid_dir, tmp_path / "run2", progress=False)
 
 
-@pytest.mark.parametrize("mode", ["bc+dagger", "bc", "official", "expl_sample"])
+@pytest.mark.parametrize("mode", ["bc+dagger", "bc", "official", "expl_sample", "dynamic_fusion"])
 def test_chunked_backward_gives_the_gradients_of_the_whole_loss(grid_dir, store, mode):
     from policy.train import iteration_backward
 
     data, latents = DataDir(grid_dir), LatentStore(store)
     env = NavEnv(data, latents)
     torch.manual_seed(0)
-    model = GASAPolicy(PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2, dropout=0.0, feat_dropout=0.0), 16).train()
+    pc = PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2, dropout=0.0, feat_dropout=0.0,
+                      dynamic_fusion=mode == "dynamic_fusion")  # fmt: skip
+    model = GASAPolicy(pc, 16).train()
     cfg = TrainConfig(policy=model.cfg, bf16=False, mode="bc" if mode == "bc" else "bc+dagger", official_loss=mode == "official",
                       dagger_feedback="expl_sample" if mode == "expl_sample" else "sample")  # fmt: skip
     batches = (data.episodes("train")[:5], data.episodes("train")[5:10])
