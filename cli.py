@@ -7,6 +7,7 @@ start fast. Every bad input surfaces as one line on stderr and exit code 2.
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import sys
 from pathlib import Path
@@ -56,14 +57,21 @@ def demo_world(
     seed: Annotated[int, typer.Option(help="world seed (same seed -> byte-identical files)")] = 0,
     size: Annotated[str, typer.Option(help="default | tiny")] = "default",
     preview: Annotated[Path | None, typer.Option(help="also write floor-plan and view PNGs here")] = None,
+    aug_paths: Annotated[
+        int, typer.Option(help="also write annotations/R2R_aug.json: this many extra paths per training house")
+    ] = 0,
 ) -> None:
     """Generate the embedded demo world: houses, viewpoints, R2R episodes, stage-1 reasoning data."""
     from pipeline.demo import generate_world
+    from pipeline.demo.augment import write_augmentation
     from pipeline.demo.preview import write_previews
 
     if size not in ("default", "tiny"):
         raise InputError("--size", f"expected default or tiny, got {size!r}")
     typer.echo(str(generate_world(out, seed=seed, size=size)))
+    if aug_paths:
+        aug = write_augmentation(out, aug_paths)
+        typer.echo(f"augmentation: {len(json.loads(aug.read_text()))} paths -> {aug}")
     if preview is not None:
         typer.echo(f"{len(write_previews(out, preview))} previews -> {preview}")
 

@@ -127,7 +127,9 @@ class InstructionMemory(NamedTuple):
 
     def select(self, rows: Tensor) -> InstructionMemory:
         """Keep the episodes `rows` ([B'] long index or [B] bool) of the batch."""
-        return InstructionMemory(self.keys[:, rows], self.values[:, rows], self.bias[rows])
+        if rows.dtype == torch.bool:
+            rows = rows.nonzero().squeeze(1)
+        return InstructionMemory(self.keys.index_select(1, rows), self.values.index_select(1, rows), self.bias.index_select(0, rows))
 
 
 class GASAPolicy(nn.Module):

@@ -339,6 +339,7 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
     sums = torch.zeros(b, 0, h)  # [B, K, H] node embedding sums (sequential inference path)
     counts = np.zeros((b, 0), dtype=np.float32)  # [B, K]
     decisions = 0
+    mem, mem_rows = memory, list(range(b))
     for t in range(max_steps):
         run = [i for i, st in enumerate(states) if not st.done]
         if not run:
@@ -400,7 +401,10 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
                 run_t = torch.tensor(run)
                 node_embeds = sums[run_t, :k] / torch.from_numpy(np.maximum(counts[run, :k], 1.0))[..., None]
                 graph = _graph_batch(feats, [st.gmap.distances for st in sts], node_embeds, k)
-                mem = memory if len(run) == b else memory.select(run_t)
+                # the running episodes' instruction memory, re-gathered only when an episode has ended since
+                # the last step (the gather copies every layer's keys/values: 14% of a demo evaluation)
+                if mem_rows != run:
+                    mem, mem_rows = (memory if len(run) == b else memory.select(run_t)), run
                 local = None
                 if model.cfg.dynamic_fusion:
                     cn = np.zeros(pano.mask.shape, np.int64)
