@@ -11,9 +11,10 @@ of `encode_panorama` + `score_nodes` over every episode still running. The feedb
 
 "teacher" and "sample" rollouts end when the agent stands at the goal (DUET: `a_t_stop` is "at the goal", not
 the predicted STOP; a sampled STOP elsewhere is a step without moving). "expl_sample" and evaluation end on the
-predicted STOP (DUET tests `feedback in (teacher, sample)` for the goal rule). Every episode also ends when no unvisited node is left or after `max_steps` decisions. An evaluation
-episode then moves to the visited node with the highest stop probability seen during the episode (DUET /
-NavGPT-2 behaviour); training rollouts skip that move, which only changes their unused trajectories.
+predicted STOP (DUET tests `feedback in (teacher, sample)` for the goal rule). Every episode also ends when no
+unvisited node is left or after `max_steps` decisions. An evaluation episode then moves to the visited node with
+the highest stop probability seen during the episode (DUET / NavGPT-2 behaviour); training rollouts skip that
+move, which only changes their unused trajectories.
 
 Node embeddings live in one tensor per batch, [B, K, H] sums and [B, K] counts, updated out of place with one
 `index_copy` (visited nodes: mean of their candidate views) and one `index_add` (ghost nodes: running mean of
