@@ -7,7 +7,6 @@ start fast. Every bad input surfaces as one line on stderr and exit code 2.
 from __future__ import annotations
 
 import functools
-import json
 import logging
 import sys
 from pathlib import Path
@@ -68,10 +67,12 @@ def demo_world(
 
     if size not in ("default", "tiny"):
         raise InputError("--size", f"expected default or tiny, got {size!r}")
+    if aug_paths < 0:  # before the world is written or printed
+        raise InputError("--aug-paths", f"expected a positive number of paths per house, got {aug_paths}")
     typer.echo(str(generate_world(out, seed=seed, size=size)))
     if aug_paths:
-        aug = write_augmentation(out, aug_paths)
-        typer.echo(f"augmentation: {len(json.loads(aug.read_text()))} paths -> {aug}")
+        aug, n_paths = write_augmentation(out, aug_paths)
+        typer.echo(f"augmentation: {n_paths} paths -> {aug}")
     if preview is not None:
         typer.echo(f"{len(write_previews(out, preview))} previews -> {preview}")
 

@@ -160,7 +160,7 @@ def test_augmentation_adds_training_paths_only_and_leaves_the_world_alone(world_
     work = tmp_path / "w"
     shutil.copytree(world_dir, work)
     before = {p.relative_to(work): p.read_bytes() for p in work.rglob("*") if p.is_file()}
-    aug = write_augmentation(work, 5)
+    aug, n_paths = write_augmentation(work, 5)
     after = {p.relative_to(work): p.read_bytes() for p in work.rglob("*") if p.is_file()}
     assert set(after) - set(before) == {aug.relative_to(work)}
     assert all(after[k] == v for k, v in before.items())  # the world's own files are untouched
@@ -169,11 +169,11 @@ def test_augmentation_adds_training_paths_only_and_leaves_the_world_alone(world_
     records = json.loads(aug.read_text())
     train_scans = {ep.scan for ep in data.episodes("train")}
     assert {r["scan"] for r in records} <= train_scans  # training houses only (3 in the tiny world)
-    assert 3 * 5 - 3 <= len(records) <= 3 * 5 and len(eps) == 3 * len(records)
+    assert 3 * 5 - 3 <= len(records) <= 3 * 5 and len(eps) == 3 * len(records) and n_paths == len(records)
     val_seen = {(r["scan"], tuple(r["path"])) for r in json.loads((work / "annotations" / "R2R_val_seen.json").read_text())}
     assert not val_seen & {(r["scan"], tuple(r["path"])) for r in records}
     world_ids = {ep.instr_id for s in ("train", "val_seen", "val_unseen") for ep in data.episodes(s)}
     assert not world_ids & {ep.instr_id for ep in eps}
     again = tmp_path / "again"
     shutil.copytree(world_dir, again)
-    assert write_augmentation(again, 5).read_bytes() == aug.read_bytes()  # deterministic in the world's seed
+    assert write_augmentation(again, 5)[0].read_bytes() == aug.read_bytes()  # deterministic in the world's seed

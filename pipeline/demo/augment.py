@@ -25,9 +25,9 @@ AUG_SPLIT = "aug"
 AUG_ID_BASE = 500_000  # path ids after the world's own (which count up from 1000 * (seed % 1000))
 
 
-def write_augmentation(data_dir: str | Path, paths_per_house: int) -> Path:
+def write_augmentation(data_dir: str | Path, paths_per_house: int) -> tuple[Path, int]:
     """Write DIR/annotations/R2R_aug.json: `paths_per_house` new paths (3 instructions each) per training house.
-    Deterministic in the world's seed; returns the file's path."""
+    Deterministic in the world's seed; returns the file's path and its number of paths."""
     root = Path(data_dir)
     stats = read_stats(root)
     if stats is None:
@@ -47,4 +47,4 @@ def write_augmentation(data_dir: str | Path, paths_per_house: int) -> Path:
         records += [r2r_record(house, r) for r in group if (house.scan, tuple(ids[i] for i in r.path)) not in held_out]
     out = root / "annotations" / f"R2R_{AUG_SPLIT}.json"
     atomic_write_bytes(out, json.dumps(records, indent=None, separators=(",", ":")).encode())
-    return out
+    return out, len(records)
