@@ -126,7 +126,7 @@ def extract(
     workers: Annotated[int, typer.Option(help="dask LocalCluster workers (0: this process)")] = 0,
     scheduler: Annotated[str | None, typer.Option(help="address of an existing dask scheduler")] = None,
     device: Annotated[str, typer.Option(help="cpu | cuda")] = "cpu",
-    dtype: Annotated[str, typer.Option(help="compute dtype: bf16 | fp32")] = "bf16",
+    dtype: Annotated[str, typer.Option(help="compute dtype: auto (bf16 where native: AMX-BF16, CUDA) | bf16 | fp32")] = "auto",
     batch_size: Annotated[int, typer.Option(help="views or instructions per forward")] = 64,
 ) -> None:
     """Run the frozen VLM once over the split's candidate views and instructions; cache the latents in zarr."""

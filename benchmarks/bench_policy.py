@@ -29,6 +29,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 def main() -> None:
     from pipeline.datadir import DataDir
+    from pipeline.memory import release_free_memory
+    from pipeline.precision import bf16_is_fast
     from pipeline.store import LatentStore
     from pipeline.synthetic_store import write_random_store
     from policy.env import NavEnv
@@ -46,10 +48,13 @@ def main() -> None:
     p.add_argument("--iterations", type=int, default=5)
     p.add_argument("--eval-episodes", type=int, default=64)
     p.add_argument("--eval-batch", type=int, default=None, help="episodes per evaluation rollout (default: --batch)")
-    p.add_argument("--fp32", action="store_true", help="no bf16 autocast")
+    p.add_argument("--dtype", choices=("auto", "bf16", "fp32"), default="auto",
+                   help="compute dtype (auto: bf16 where native, pipeline.precision)")
     p.add_argument("--hidden", type=int, default=768, help="policy width (768 = official)")
     p.add_argument("--model", action="store_true", help="also run bench_model at the official shapes")
     p.add_argument("--splits", default="train,val_unseen", help="splits of the synthetic store (train is needed to train)")
+    p.add_argument("--loss-slots", type=int, default=None, help="padded graph slots per loss chunk (default: train.py's)")
+    p.add_argument("--cache-gb", type=float, default=None, help="store chunk cache (default: LatentStore's)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
 
@@ -59,11 +64,13 @@ def main() -> None:
         t0 = time.perf_counter()
         write_random_store(store, args.data_dir, splits, d_model=args.width)
         print(f"wrote synthetic store {store} in {time.perf_counter() - t0:.0f} s")
-    data, latents = DataDir(args.data_dir), LatentStore(store)
+    data = DataDir(args.data_dir)
+    latents = LatentStore(store) if args.cache_gb is None else LatentStore(store, cache_bytes=int(args.cache_gb * (1 << 30)))
     env = NavEnv(data, latents)
     heads = 12 if args.hidden % 12 == 0 else 2
     pc = PolicyConfig() if args.hidden == 768 else PolicyConfig(hidden=args.hidden, heads=heads, ffn=4 * args.hidden)
-    cfg = TrainConfig(batch_size=args.batch, bf16=not args.fp32, policy=pc)
+    bf16 = bf16_is_fast() if args.dtype == "auto" else args.dtype == "bf16"
+    cfg = TrainConfig(batch_size=args.batch, bf16=bf16, policy=pc)
     torch.manual_seed(0)
     model = GASAPolicy(pc, latents.d_model).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
@@ -71,11 +78,13 @@ def main() -> None:
     results: dict[str, object] = {"store": str(store), "width": latents.d_model, "batch": args.batch,
                                   "bf16": cfg.bf16, "threads": torch.get_num_threads()}  # fmt: skip
     times, episodes = [], 0
+    slots = {} if args.loss_slots is None else {"max_slots": args.loss_slots}
     for k in range(args.iterations + 1 if args.iterations else 0):
         bs = [[train_eps[i] for i in batch_at(len(train_eps), args.batch, 2 * k + r, 0, 0)] for r in (0, 1)]
         t0 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
-        _, n = iteration_backward(model, env, (bs[0], bs[1]), cfg)  # the production path (policy/train.py)
+        _, n = iteration_backward(model, env, (bs[0], bs[1]), cfg, **slots)  # the production path (policy/train.py)
+        release_free_memory()  # as train.py
         apply_gradients(model, opt, cfg.grad_clip)
         if k:  # the first iteration warms the store cache and the GEMM primitive caches
             times.append(time.perf_counter() - t0)

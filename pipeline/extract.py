@@ -14,6 +14,7 @@ Re-running the same command finds `_pending.json`, redoes (2) and continues (3).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -28,6 +29,7 @@ from pipeline.datadir import DataDir
 from pipeline.errors import InputError
 from pipeline.jsonio import atomic_write_json, read_json
 from pipeline.manifest import backbone_fingerprint, code_version, file_sha256
+from pipeline.precision import default_compute_dtype
 from pipeline.prompts import INSTRUCTION_TEMPLATE, VIEW_QUERY, view_prompt
 from pipeline.store import (
     IDENTITY_KEYS,
@@ -42,7 +44,7 @@ from pipeline.store import (
 log = logging.getLogger(__name__)
 PENDING_FILE = "_pending.json"
 KEY_CHUNK = 1 << 16
-DTYPES = ("bf16", "fp32")
+DTYPES = ("auto", "bf16", "fp32")
 
 
 @dataclass(frozen=True)
@@ -56,7 +58,10 @@ class ExtractConfig:
     workers: int = 0  # 0: this process; N: a dask LocalCluster of N single-thread workers
     scheduler: str | None = None  # address of an existing dask scheduler (multi-GPU, multi-node)
     device: str = "cpu"  # "cpu" | "cuda"
-    dtype: str = "bf16"  # compute dtype of the frozen VLM ("bf16" uses AMX on this CPU); stored as float16
+    # compute dtype of the frozen VLM; "auto" = the existing store's, else bf16 where it is native (AMX-BF16,
+    # CUDA) and fp32 elsewhere (pipeline.precision); the manifest records the resolved one (`resolved_dtype`).
+    # Latents are stored as float16 either way
+    dtype: str = "auto"
     batch_size: int = 64  # views or instructions per forward pass
     query_text: str = VIEW_QUERY  # fixed Q-former text input for view latents
 
@@ -131,6 +136,18 @@ def _create_store(path: Path, d_model: int) -> None:
     g.create_array("instructions/latents", shape=(0, d_model), chunks=(tc, d_model), dtype=STORAGE_DTYPE)
     g.create_array("instructions/offsets", shape=(1,), chunks=(KEY_CHUNK,), dtype="int64")
     g.create_array("instructions/done", shape=(0,), chunks=(1,), dtype="uint8")
+
+
+def resolved_dtype(cfg: ExtractConfig) -> str:
+    """`cfg.dtype`, with "auto" resolved: the compute dtype of the store being extended (so a store begun on a
+    machine with native bf16 can be finished on one without), else `default_compute_dtype` of the device."""
+    if cfg.dtype != "auto":
+        return cfg.dtype
+    try:
+        old = json.loads((cfg.store / "zarr.json").read_text())["attributes"]["manifest"]["compute_dtype"]
+    except (OSError, ValueError, KeyError, TypeError):  # no store yet, or not one of ours: checked later
+        old = None
+    return old if old in DTYPES[1:] else default_compute_dtype(cfg.device)
 
 
 def _identity(cfg: ExtractConfig, backbone_dir: Path, source_fp: dict) -> dict:
@@ -255,6 +272,7 @@ def run_extract(cfg: ExtractConfig) -> ExtractSummary:
     from pipeline.extract_units import WorkerContext, run_units, source_fingerprint
 
     t_start = time.perf_counter()
+    cfg = dataclasses.replace(cfg, dtype=resolved_dtype(cfg))
     data = DataDir(cfg.data_dir)
     data.episodes(cfg.split)  # validate the split before touching the store
     backbone_dir = vlm.resolve_backbone(cfg.backbone, cfg.backbone_path)

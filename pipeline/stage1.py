@@ -24,7 +24,7 @@ import os
 import shutil
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ from pipeline.datadir import DataDir
 from pipeline.errors import InputError
 from pipeline.jsonio import read_json
 from pipeline.navgpt_instruct import Stage1Record, read_stage1_records
+from pipeline.precision import bf16_is_fast
 from pipeline.vlm_optim import param_groups, warmup_cosine_lr
 
 log = logging.getLogger(__name__)
@@ -59,7 +60,7 @@ class Stage1Config:
     val_repetition_penalty: float = 1.5  # official generation default; a 1k-token BPE (tiny) reads better at 1.0
     grounding_weight: float = 1.0  # selection score = BLEU-4 + weight * decision grounding (%), when available
     seed: int = 0
-    bf16: bool = True
+    bf16: bool = field(default_factory=bf16_is_fast)  # autocast where bf16 is native (pipeline.precision)
 
     def __post_init__(self) -> None:
         for name in ("epochs", "warmup_steps", "batch_size", "micro_batch", "val_beams", "val_max_new_tokens"):

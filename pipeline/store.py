@@ -65,9 +65,15 @@ def _zarr():
 
 
 class LatentStore:
-    """Read-only access to a finished store, with a bounded LRU cache of decompressed chunks."""
+    """Read-only access to a finished store, with a bounded LRU cache of decompressed chunks.
 
-    def __init__(self, path: str | Path, cache_bytes: int = 1 << 30) -> None:
+    512 MB by default: training draws episodes from every scan, so a cache holds ~10% of a 5.3 GB XL store
+    whatever its size (halving it from 1 GB changed an XL iteration's time by less than the noise, and brought the
+    run under 3 GB of RSS); evaluation batches episodes scan by scan (`policy.evaluate_policy.predict`), so
+    its working set is a scan or two.
+    """
+
+    def __init__(self, path: str | Path, cache_bytes: int = 1 << 29) -> None:
         zarr = _zarr()
         self.path = Path(path)
         if not (self.path / "zarr.json").is_file():

@@ -27,7 +27,7 @@ import json
 import logging
 import re
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +36,7 @@ import torch
 from pipeline import prompts
 from pipeline.demo.captions import DemoLabeller, ViewLabels
 from pipeline.errors import InputError
+from pipeline.precision import bf16_is_fast
 from pipeline.vlm_optim import param_groups, warmup_cosine_lr
 
 log = logging.getLogger(__name__)
@@ -58,7 +59,7 @@ class PretrainConfig:
     eval_split: str = "val_unseen"  # caption accuracy measured on this split of the --eval-data-dir world
     eval_views: int = 256
     max_views: int = 0  # training views kept (0 = all; a seeded subset, for tests)
-    bf16: bool = True  # autocast (AMX); weights stay float32
+    bf16: bool = field(default_factory=bf16_is_fast)  # autocast where bf16 is native (pipeline.precision); fp32 weights
 
     def __post_init__(self) -> None:
         if min(self.steps, self.batch_size, self.eval_views) < 1 or self.lr <= 0:

@@ -34,6 +34,7 @@ from torch import Tensor
 
 from pipeline.annotations import Episode
 from pipeline.candidates import view_heading_elevation
+from pipeline.precision import bf16_is_fast
 from pipeline.store import N_QUERY
 from policy.batch import (
     LOC_DIM,
@@ -184,7 +185,7 @@ def rollout(
     feedback: str,
     *,
     max_steps: int = MAX_STEPS,
-    bf16: bool = True,
+    bf16: bool | None = None,
     with_loss: bool | None = None,
     expl_max_ratio: float = 0.6,
 ) -> RolloutResult:
@@ -192,10 +193,12 @@ def rollout(
 
     The whole rollout runs inside ONE autocast region: autocast caches the bf16 copy of every weight for the
     region, so each weight is cast once per rollout (and its gradient copied back once) instead of at every
-    step; per-step casts and grad copies of the ~47M weights were a quarter of the training time.
+    step; per-step casts and grad copies of the ~47M weights were a quarter of the training time. `bf16` None =
+    where bf16 is native (`pipeline.precision`).
     """
     if feedback not in FEEDBACKS:
         raise ValueError(f"rollout: feedback must be one of {FEEDBACKS}, got {feedback!r}")
+    bf16 = bf16_is_fast() if bf16 is None else bf16
     with autocast_context(bf16)():
         return _rollout(model, env, episodes, feedback, max_steps=max_steps, bf16=bf16, with_loss=with_loss,
                         expl_max_ratio=expl_max_ratio)  # fmt: skip

@@ -35,6 +35,7 @@ from pipeline.annotations import Episode
 from pipeline.datadir import DataDir
 from pipeline.errors import InputError
 from pipeline.jsonio import atomic_write_bytes
+from pipeline.memory import release_free_memory
 from pipeline.store import LatentStore
 from policy.checkpoint import (
     BEST,
@@ -51,7 +52,7 @@ from policy.env import NavEnv
 from policy.evaluate_policy import predict, score_predictions
 from policy.metrics import METRIC_KEYS
 from policy.model import GASAPolicy
-from policy.rollout import decisions_loss, rollout
+from policy.rollout import DecisionLog, decisions_loss, rollout
 from policy.train_config import TrainConfig
 
 log = logging.getLogger(__name__)
@@ -87,12 +88,47 @@ def iteration_loss(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episode],
     return cfg.bc_weight * bc + dagger, len(bc_eps) + len(dagger_eps)
 
 
+# padded graph slots (episodes x their most decisions x (1 + most nodes)) per loss chunk, times the policy width:
+# 512 slots at the official width 768 (the loss pass's activations grow with slots x width)
+LOSS_CHUNK_BUDGET = 512 * 768
+
+
+def loss_chunk_slots(hidden: int) -> int:
+    return max(1, LOSS_CHUNK_BUDGET // hidden)
+
+
+def loss_chunks(log: DecisionLog, n_episodes: int, max_slots: int) -> list[tuple[int, int]]:
+    """Consecutive episode ranges [lo, hi) for the chunked loss pass, each as many episodes as fit in `max_slots`
+    padded graph slots (at least one episode).
+
+    Why slots and not a fixed episode count: the loss pass pads a chunk to its longest episode and largest map,
+    and its activations grow with that padded size. An untrained policy on R2R runs 15 decisions over maps of
+    ~60 nodes, 16x the slots of a 6-decision episode over 20 nodes; eight such episodes per chunk peaked at 7.1 GB
+    of RSS at XL width (1 GB store cache), 512 slots at 2.8 GB (512 MB cache; 2026-12-16). The budget keeps the peak
+    flat whatever the episodes; at the demo's width 256 (1,536 slots) the step time did not change measurably.
+    """
+    decisions = np.zeros(n_episodes, np.int64)
+    nodes = np.ones(n_episodes, np.int64)
+    for e, mask in zip(log.episode, log.action_mask, strict=True):
+        decisions[e] += 1
+        nodes[e] = max(nodes[e], len(mask))
+    out, lo = [], 0
+    while lo < n_episodes:
+        hi = lo + 1
+        while hi < n_episodes and (hi + 1 - lo) * decisions[lo : hi + 1].max() * nodes[lo : hi + 1].max() <= max_slots:
+            hi += 1
+        out.append((lo, hi))
+        lo = hi
+    return out
+
+
 def iteration_backward(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episode], list[Episode]], cfg: TrainConfig,
-                       chunk_episodes: int = 8) -> tuple[float, int]:  # fmt: skip
+                       max_slots: int | None = None) -> tuple[float, int]:  # fmt: skip
     """`iteration_loss(...).backward()` with bounded memory: collect both rollouts, then run the batched loss
-    pass `chunk_episodes` episodes at a time, calling backward per chunk (gradients add up to the same sum).
-    Returns the loss value and the number of rollout episodes."""
+    pass over `loss_chunks`, calling backward per chunk (gradients add up to the same sum).
+    Returns the loss value and the number of rollout episodes. `max_slots` None = `loss_chunk_slots` of the width."""
     bc_eps, dagger_eps = batches
+    max_slots = loss_chunk_slots(model.cfg.hidden) if max_slots is None else max_slots
     kw = {"max_steps": cfg.max_steps, "bf16": cfg.bf16, "with_loss": False}
     terms = [(bc_eps, rollout(model, env, bc_eps, "teacher", **kw).log, 1.0 if cfg.mode == "bc" else cfg.bc_weight)]
     if cfg.mode == "bc":
@@ -105,8 +141,7 @@ def iteration_backward(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episo
         n = len(bc_eps) + len(dagger_eps)
     total = 0.0
     for eps, log, weight in terms:
-        for lo in range(0, len(eps), chunk_episodes):
-            hi = min(lo + chunk_episodes, len(eps))
+        for lo, hi in loss_chunks(log, len(eps), max_slots):
             loss = decisions_loss(model, env, eps[lo:hi], log.subset(lo, hi), cfg.bf16) * (weight / len(eps))
             if loss.requires_grad:
                 loss.backward()
@@ -307,6 +342,7 @@ def train_policy(cfg: TrainConfig, store: Path, data_dir: Path, out: Path, resum
                 opt.zero_grad(set_to_none=True)
                 last_loss, n = iteration_backward(model, env, (bs[0], bs[-1]), warm if it <= cfg.bc_warmup else cfg)
                 apply_gradients(model, opt, cfg.grad_clip)
+                release_free_memory()  # the iteration's activations, so RSS does not creep (pipeline/memory.py)
                 episodes += n
                 loop["loss_sum"] += last_loss
                 loop["loss_n"] += 1

@@ -14,6 +14,7 @@ from typing import Any
 
 from pipeline.errors import InputError
 from pipeline.jsonio import read_json
+from pipeline.precision import bf16_is_fast
 from policy.model import PolicyConfig
 
 MODES = ("bc+dagger", "bc")
@@ -49,7 +50,9 @@ class TrainConfig:
     init_from: str | None = None  # policy checkpoint whose weights start the run (fine-tuning, e.g. DAgger after BC)
     blind: bool = False  # zero every view latent, train and eval (the "blind" baseline)
     seed: int = 0  # seeds weights, episode order, dropout and sampling
-    bf16: bool = True  # bf16 autocast for matmuls (fp32 master weights); AMX makes it ~7x faster on CPU
+    # bf16 autocast for matmuls (fp32 master weights); default: where bf16 is native (AMX-BF16: ~7x faster than
+    # fp32; emulated on plain AVX-512 it is ~3x slower), see pipeline.precision; the saved config keeps it
+    bf16: bool = field(default_factory=bf16_is_fast)
     threads: int = 0  # torch threads (0 = every core this process may run on)
     policy: PolicyConfig = field(default_factory=PolicyConfig)  # the graph policy's architecture
 

@@ -236,3 +236,21 @@ def test_dropout_in_bf16_scales_like_fp32():
     assert a.dtype == torch.bfloat16
     assert torch.equal(a != 0, b != 0)  # same mask for the same seed
     assert torch.allclose(a.float(), b, rtol=1e-2)
+
+
+def test_predict_keeps_the_episode_order_and_each_episode_is_its_own(tiny_world, tmp_path):
+    """predict batches scan by scan; the output is in input order, and each trajectory is that of the episode
+    evaluated alone (batch-mates only add masked padding)."""
+    from policy.evaluate_policy import predict
+
+    store = LatentStore(write_random_store(tmp_path / "store", tiny_world, ["val_unseen", "val_seen"], d_model=16))
+    data = DataDir(tiny_world)
+    torch.manual_seed(0)
+    model = GASAPolicy(TINY, store.d_model).eval()
+    env = NavEnv(data, store)
+    eps = [ep for pair in zip(data.episodes("val_unseen")[:6], data.episodes("val_seen")[:6], strict=True) for ep in pair]
+    assert len({ep.scan for ep in eps}) > 1 and eps != sorted(eps, key=lambda e: e.scan)  # scans interleave
+    preds = predict(model, env, eps, batch_size=4, bf16=False)
+    assert [p["instr_id"] for p in preds] == [ep.instr_id for ep in eps]
+    alone = [predict(model, env, [ep], batch_size=1, bf16=False)[0] for ep in eps]
+    assert preds == alone

@@ -139,7 +139,7 @@ def test_chunked_backward_gives_the_gradients_of_the_whole_loss(grid_dir, store,
     want = [p.grad.clone() for p in model.parameters()]
     model.zero_grad(set_to_none=True)
     torch.manual_seed(7)
-    value, _ = iteration_backward(model, env, batches, cfg, chunk_episodes=2)
+    value, _ = iteration_backward(model, env, batches, cfg, max_slots=64)  # several chunks
     assert value == pytest.approx(whole.item(), rel=1e-5)
     for p, g in zip(model.parameters(), want, strict=True):
         torch.testing.assert_close(p.grad, g, rtol=1e-4, atol=1e-6)
@@ -182,3 +182,23 @@ def test_init_from_starts_from_another_runs_weights(grid_dir, store, tmp_path):
     with pytest.raises(InputError, match="architecture.*hidden"):
         train_policy(other, store, grid_dir, tmp_path / "bad", progress=False)
     assert not (tmp_path / "bad").exists()  # refused before the run directory is made
+
+
+def test_loss_chunks_fit_the_slot_budget():
+    import numpy as np
+
+    from policy.rollout import DecisionLog
+    from policy.train import loss_chunks
+
+    log = DecisionLog()
+    # episode: (decisions, nodes incl. STOP at its largest map)
+    shape = {0: (2, 5), 1: (3, 4), 2: (15, 61), 3: (1, 3), 4: (2, 9)}
+    for e, (n, k) in shape.items():
+        for s in range(n):
+            log.episode.append(e)
+            log.action_mask.append(np.ones(k - (n - 1 - s), bool))  # the map grows; the last decision is largest
+    chunks = loss_chunks(log, 5, max_slots=40)
+    # [0, 1]: 2 eps x 3 decisions x 5 nodes = 30 <= 40; episode 2 alone (915 > 40); [3, 4]: 2 x 2 x 9 = 36
+    assert chunks == [(0, 2), (2, 3), (3, 5)]
+    assert loss_chunks(log, 5, max_slots=10_000) == [(0, 5)]
+    assert loss_chunks(log, 5, max_slots=1) == [(i, i + 1) for i in range(5)]
