@@ -29,7 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def main() -> None:
     from pipeline.datadir import DataDir
-    from pipeline.memory import release_free_memory
+    from pipeline.memory import HeapTrimmer
     from pipeline.precision import bf16_is_fast
     from pipeline.store import LatentStore
     from pipeline.synthetic_store import write_random_store
@@ -78,13 +78,14 @@ def main() -> None:
     results: dict[str, object] = {"store": str(store), "width": latents.d_model, "batch": args.batch,
                                   "bf16": cfg.bf16, "threads": torch.get_num_threads()}  # fmt: skip
     times, episodes = [], 0
+    trim = HeapTrimmer()
     slots = {} if args.loss_slots is None else {"max_slots": args.loss_slots}
     for k in range(args.iterations + 1 if args.iterations else 0):
         bs = [[train_eps[i] for i in batch_at(len(train_eps), args.batch, 2 * k + r, 0, 0)] for r in (0, 1)]
         t0 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
         _, n = iteration_backward(model, env, (bs[0], bs[1]), cfg, **slots)  # the production path (policy/train.py)
-        release_free_memory()  # as train.py
+        trim()  # as train.py
         apply_gradients(model, opt, cfg.grad_clip)
         if k:  # the first iteration warms the store cache and the GEMM primitive caches
             times.append(time.perf_counter() - t0)

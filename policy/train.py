@@ -35,7 +35,7 @@ from pipeline.annotations import Episode
 from pipeline.datadir import DataDir
 from pipeline.errors import InputError
 from pipeline.jsonio import atomic_write_bytes
-from pipeline.memory import release_free_memory
+from pipeline.memory import HeapTrimmer
 from pipeline.store import LatentStore
 from policy.checkpoint import (
     BEST,
@@ -331,6 +331,7 @@ def train_policy(cfg: TrainConfig, store: Path, data_dir: Path, out: Path, resum
     # BC warm-up: sampled rollouts of a random policy wander for max_steps and teach it to stop late; teacher
     # forcing first gives DAgger a policy whose mistakes are worth correcting (batch numbering is unchanged)
     warm = cfg.replace(mode="bc", official_loss=False)
+    trim = HeapTrimmer()
     with bar:
         for it in range(start + 1, cfg.iterations + 1):
             t0 = time.perf_counter()
@@ -342,7 +343,7 @@ def train_policy(cfg: TrainConfig, store: Path, data_dir: Path, out: Path, resum
                 opt.zero_grad(set_to_none=True)
                 last_loss, n = iteration_backward(model, env, (bs[0], bs[-1]), warm if it <= cfg.bc_warmup else cfg)
                 apply_gradients(model, opt, cfg.grad_clip)
-                release_free_memory()  # the iteration's activations, so RSS does not creep (pipeline/memory.py)
+                trim()  # the iteration's freed activations, once RSS has crept (pipeline/memory.py)
                 episodes += n
                 loop["loss_sum"] += last_loss
                 loop["loss_n"] += 1

@@ -202,3 +202,19 @@ def test_loss_chunks_fit_the_slot_budget():
     assert chunks == [(0, 2), (2, 3), (3, 5)]
     assert loss_chunks(log, 5, max_slots=10_000) == [(0, 5)]
     assert loss_chunks(log, 5, max_slots=1) == [(i, i + 1) for i in range(5)]
+
+
+def test_heap_trimmer_trims_only_after_the_rss_has_grown(monkeypatch):
+    import pipeline.memory as memory
+
+    rss, trims = [1000], []
+    monkeypatch.setattr(memory, "rss_bytes", lambda: rss[0])
+    monkeypatch.setattr(memory, "release_free_memory", lambda: trims.append(rss[0]) or True)
+    trim = memory.HeapTrimmer(slack=100)
+    rss[0] = 1100
+    assert not trim() and trims == []  # grown by exactly the slack: no trim
+    rss[0] = 1101
+    assert trim() and trims == [1101]
+    assert trim.base == 1101  # the new baseline is the RSS after the trim
+    rss[0] = 1150
+    assert not trim() and trims == [1101]
