@@ -85,8 +85,8 @@ def main() -> None:
         t0 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
         _, n = iteration_backward(model, env, (bs[0], bs[1]), cfg, **slots)  # the production path (policy/train.py)
-        trim()  # as train.py
         apply_gradients(model, opt, cfg.grad_clip)
+        trim()  # as train.py
         if k:  # the first iteration warms the store cache and the GEMM primitive caches
             times.append(time.perf_counter() - t0)
             episodes += n

@@ -138,15 +138,12 @@ def _create_store(path: Path, d_model: int) -> None:
     g.create_array("instructions/done", shape=(0,), chunks=(1,), dtype="uint8")
 
 
-def resolved_dtype(cfg: ExtractConfig) -> str:
-    """`cfg.dtype`, with "auto" resolved: the compute dtype of the store being extended (so a store begun on a
-    machine with native bf16 can be finished on one without), else `default_compute_dtype` of the device."""
+def resolved_dtype(cfg: ExtractConfig, old_manifest: dict | None) -> str:
+    """`cfg.dtype`, with "auto" resolved: the compute dtype of the store being extended (`old_manifest`, so a
+    store begun on a machine with native bf16 can be finished on one without), else `default_compute_dtype`."""
     if cfg.dtype != "auto":
         return cfg.dtype
-    try:
-        old = json.loads((cfg.store / "zarr.json").read_text())["attributes"]["manifest"]["compute_dtype"]
-    except (OSError, ValueError, KeyError, TypeError):  # no store yet, or not one of ours: checked later
-        old = None
+    old = (old_manifest or {}).get("compute_dtype")
     return old if old in DTYPES[1:] else default_compute_dtype(cfg.device)
 
 
@@ -272,19 +269,19 @@ def run_extract(cfg: ExtractConfig) -> ExtractSummary:
     from pipeline.extract_units import WorkerContext, run_units, source_fingerprint
 
     t_start = time.perf_counter()
-    cfg = dataclasses.replace(cfg, dtype=resolved_dtype(cfg))
     data = DataDir(cfg.data_dir)
     data.episodes(cfg.split)  # validate the split before touching the store
     backbone_dir = vlm.resolve_backbone(cfg.backbone, cfg.backbone_path)
-    identity = _identity(cfg, backbone_dir, source_fingerprint(cfg.images, cfg.data_dir))
     store = cfg.store
     if store.exists() and not (store / "zarr.json").is_file():
         raise InputError(store, "exists but is not a zarr store; choose another --store")
-    if not store.exists():
+    group = _open_rw(store) if store.exists() else None
+    old_manifest = dict(group.attrs).get("manifest") if group is not None else None
+    cfg = dataclasses.replace(cfg, dtype=resolved_dtype(cfg, old_manifest))
+    identity = _identity(cfg, backbone_dir, source_fingerprint(cfg.images, cfg.data_dir))
+    if group is None:
         _create_store(store, identity["backbone"]["d_model"])
-    group = _open_rw(store)
-    attrs = dict(group.attrs)
-    old_manifest = attrs.get("manifest")
+        group = _open_rw(store)
     if old_manifest:
         _check_identity(store, old_manifest, identity)
     pending_path = store / PENDING_FILE

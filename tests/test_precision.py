@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -26,7 +27,7 @@ def test_env_override_decides(monkeypatch, value, fast):
     assert bf16_is_fast() is fast
     assert default_compute_dtype() == ("bf16" if fast else "fp32")
     assert TrainConfig().bf16 is fast
-    assert resolved_dtype(ExtractConfig(split="train", data_dir=Path("d"), store=Path("s"))) == ("bf16" if fast else "fp32")
+    assert resolved_dtype(ExtractConfig(split="train", data_dir=Path("d"), store=Path("s")), None) == ("bf16" if fast else "fp32")
 
 
 def test_env_override_must_be_0_or_1(monkeypatch):
@@ -45,20 +46,32 @@ def test_explicit_dtype_and_saved_configs_are_kept(monkeypatch):
     monkeypatch.setenv(ENV_OVERRIDE, "0")
     saved = TrainConfig(bf16=True).to_dict()
     assert TrainConfig.from_dict(saved).bf16 is True
-    assert resolved_dtype(ExtractConfig(split="train", data_dir=Path("d"), store=Path("s"), dtype="bf16")) == "bf16"
+    assert resolved_dtype(ExtractConfig(split="train", data_dir=Path("d"), store=Path("s"), dtype="bf16"), None) == "bf16"
     with pytest.raises(InputError, match="expected one of auto, bf16, fp32"):
         ExtractConfig(split="train", data_dir=Path("d"), store=Path("s"), dtype="fp8")
 
 
-def test_auto_extends_a_store_in_its_own_dtype(monkeypatch, tmp_path):
+def test_auto_extends_a_store_in_its_own_dtype(monkeypatch):
     """A store begun where bf16 is native is finished in bf16 on a machine where it is not (and vice versa)."""
-    import json
-
     monkeypatch.setenv(ENV_OVERRIDE, "0")
+    auto = ExtractConfig(split="train", data_dir=Path("d"), store=Path("s"))
+    assert resolved_dtype(auto, {"compute_dtype": "bf16"}) == "bf16"
+    assert resolved_dtype(dataclasses.replace(auto, dtype="fp32"), {"compute_dtype": "bf16"}) == "fp32"
+    assert resolved_dtype(auto, {"compute_dtype": "none"}) == "fp32"  # a synthetic store: the machine decides
+    assert resolved_dtype(auto, None) == "fp32"
+
+
+def test_extract_auto_takes_the_stores_dtype(tiny_backbone, tmp_path, monkeypatch):
+    """End to end: a store extracted in bf16 is extended with --dtype auto on an fp32 machine, not refused."""
+    from pipeline.extract import run_extract
+    from pipeline.store import LatentStore
+    from tests.conftest import write_feature_world
+
+    world = write_feature_world(tmp_path / "world")
     store = tmp_path / "latents.zarr"
-    store.mkdir()
-    (store / "zarr.json").write_text(json.dumps({"attributes": {"manifest": {"compute_dtype": "bf16"}}}))
-    assert resolved_dtype(ExtractConfig(split="train", data_dir=Path("d"), store=store)) == "bf16"
-    assert resolved_dtype(ExtractConfig(split="train", data_dir=Path("d"), store=store, dtype="fp32")) == "fp32"
-    (store / "zarr.json").write_text("{not json")
-    assert resolved_dtype(ExtractConfig(split="train", data_dir=Path("d"), store=store)) == "fp32"
+    kw = {"data_dir": world, "store": store, "backbone_path": tiny_backbone, "images": str(world / "feats.h5"), "batch_size": 8}
+    monkeypatch.setenv(ENV_OVERRIDE, "1")
+    run_extract(ExtractConfig(split="train", **kw))
+    monkeypatch.setenv(ENV_OVERRIDE, "0")
+    run_extract(ExtractConfig(split="val_seen", **kw))
+    assert LatentStore(store).manifest["compute_dtype"] == "bf16"
