@@ -84,7 +84,9 @@ class Stage1Config:
         data.update({k: v for k, v in overrides.items() if v is not None})
         try:
             return cls(**data)
-        except InputError as e:
+        except InputError as e:  # __post_init__ names "tune config"; name the file instead
+            if e.path != "tune config":  # another input (e.g. the NAVGPT2_BF16 of a default): keep its name
+                raise
             raise InputError(path, e.what, field=e.field) from None
 
 

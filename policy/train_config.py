@@ -109,6 +109,8 @@ class TrainConfig:
         except TypeError as e:
             raise InputError(source, str(e)) from None
         except InputError as e:  # __post_init__ names "train config"; name the file it came from instead
+            if e.path != "train config":  # another input (e.g. the NAVGPT2_BF16 of a default): keep its name
+                raise
             raise InputError(source, e.what, record=e.record, field=e.field) from None
 
     @classmethod

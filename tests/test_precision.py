@@ -75,3 +75,15 @@ def test_extract_auto_takes_the_stores_dtype(tiny_backbone, tmp_path, monkeypatc
     monkeypatch.setenv(ENV_OVERRIDE, "0")
     run_extract(ExtractConfig(split="val_seen", **kw))
     assert LatentStore(store).manifest["compute_dtype"] == "bf16"
+
+
+def test_a_bad_override_is_named_not_blamed_on_the_preset(monkeypatch, tmp_path):
+    from pipeline.stage1 import Stage1Config
+
+    monkeypatch.setenv(ENV_OVERRIDE, "yes")
+    preset = tmp_path / "preset.json"
+    preset.write_text("{}")
+    for load in (TrainConfig.from_json, Stage1Config.from_json):
+        with pytest.raises(InputError) as e:
+            load(preset)
+        assert e.value.path == ENV_OVERRIDE
