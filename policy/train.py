@@ -186,7 +186,10 @@ class TrainSummary:
 
 
 def _threads(cfg: TrainConfig) -> None:
-    n = cfg.threads or len(os.sched_getaffinity(0))
+    """cfg.threads, else OMP_NUM_THREADS (the usual way to share a node), else every core we may run on. The count
+    never changes the numbers (the loss pass has no thread-order-dependent op), only the speed."""
+    env = os.environ.get("OMP_NUM_THREADS", "")
+    n = cfg.threads or (int(env) if env.isdigit() and int(env) > 0 else len(os.sched_getaffinity(0)))
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
 

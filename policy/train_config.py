@@ -53,7 +53,7 @@ class TrainConfig:
     # bf16 autocast for matmuls (fp32 master weights); default: where bf16 is native (AMX-BF16: ~7x faster than
     # fp32; emulated on plain AVX-512 it is ~3x slower), see pipeline.precision; the saved config keeps it
     bf16: bool = field(default_factory=bf16_is_fast)
-    threads: int = 0  # torch threads (0 = every core this process may run on)
+    threads: int = 0  # torch threads (0 = OMP_NUM_THREADS if set, else every core this process may run on)
     policy: PolicyConfig = field(default_factory=PolicyConfig)  # the graph policy's architecture
 
     def __post_init__(self) -> None:

@@ -137,6 +137,11 @@ def _(root, request):
     return _train(root, "lr", "positive number, got 0", "--lr", "0")
 
 
+@case("train_bc_weight_negative")
+def _(root, request):
+    return _train(root, "bc_weight", "non-negative number, got -0.5", "--bc-weight", "-0.5")
+
+
 @case("train_fraction_out_of_range")
 def _(root, request):
     return _train(root, "train_fraction", r"fraction in \(0, 1\]", "--train-fraction", "1.5")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -218,3 +219,20 @@ def test_heap_trimmer_trims_only_after_the_rss_has_grown(monkeypatch):
     assert trim.base == 1101  # the new baseline is the RSS after the trim
     rss[0] = 1150
     assert not trim() and trims == [1101]
+
+
+def test_thread_count_follows_the_config_then_omp_num_threads(monkeypatch):
+    from policy.train import _threads
+
+    before = torch.get_num_threads()
+    try:
+        monkeypatch.setenv("OMP_NUM_THREADS", "1")
+        _threads(TrainConfig(threads=0))
+        assert torch.get_num_threads() == 1
+        _threads(TrainConfig(threads=2))
+        assert torch.get_num_threads() == 2
+        monkeypatch.setenv("OMP_NUM_THREADS", "not-a-number")  # ignored: every core we may run on
+        _threads(TrainConfig(threads=0))
+        assert torch.get_num_threads() == len(os.sched_getaffinity(0))
+    finally:
+        torch.set_num_threads(before)
