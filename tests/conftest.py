@@ -3,15 +3,9 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pytest
-
-# One torch thread per test process (and for the CLI subprocesses, which inherit it): the tests' models are tiny,
-# and on 2 cores a second thread costs more than it gives (the 150-iteration training test: 17.6 s with one
-# thread, 32.0 s with two). No result depends on the thread count (see tests/test_rollout.py).
-os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
