@@ -36,19 +36,29 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
-def fact_tokens(labels, d: int, table: dict[str, np.ndarray], rng: np.random.Generator, n_query: int) -> np.ndarray:
+class FactSpace:
+    """Fixed random N(0, 1) embeddings by name ("colour:pink", "word:turn", ...), drawn on first use from one
+    seeded generator, so views and words that name the same fact share a vector."""
+
+    def __init__(self, d: int, seed: int) -> None:
+        self.d, self.rng, self.table = d, np.random.default_rng(seed), {}
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.table
+
+    def __call__(self, name: str) -> np.ndarray:
+        if name not in self.table:
+            self.table[name] = self.rng.standard_normal(self.d).astype(np.float32)
+        return self.table[name]
+
+
+def fact_tokens(labels, space: FactSpace, n_query: int) -> np.ndarray:
     """[n_query, d] float32: one token per fact of the view (destinations first, then objects), zeros after."""
-
-    def emb(name: str) -> np.ndarray:
-        if name not in table:
-            table[name] = rng.standard_normal(d).astype(np.float32)
-        return table[name]
-
-    facts = [emb("role:lead") + emb(f"kind:{x.kind}") + emb(f"room:{x.room}") for x in labels.leads]
+    facts = [space("role:lead") + space(f"kind:{x.kind}") + space(f"room:{x.room}") for x in labels.leads]
     for obj in labels.objects:
         colour, kind = obj.split(" ", 1)
-        facts.append(emb("role:object") + emb(f"colour:{colour}") + emb(f"type:{kind}"))
-    out = np.zeros((n_query, d), np.float32)
+        facts.append(space("role:object") + space(f"colour:{colour}") + space(f"type:{kind}"))
+    out = np.zeros((n_query, space.d), np.float32)
     for i, f in enumerate(facts[:n_query]):
         out[i] = f / np.sqrt(3.0)  # unit variance per dimension, like a normed LLM state
     return out
@@ -58,42 +68,79 @@ STAIRS = {"stairs", "steps", "staircase", "stairwell", "upstairs", "downstairs",
 DOORS = {"doorway", "door", "doorframe", "entrance"}
 
 
-def word_tokens(text: str, d: int, table: dict[str, np.ndarray], rng: np.random.Generator) -> np.ndarray:
+def word_tokens(text: str, space: FactSpace) -> np.ndarray:
     """[words, d] float32: the instruction as one token per word, in the views' fact space - a colour, object
     type, room type (first word of a two-word name), stairs or door word gets the embedding the view facts use,
     any other word its own fixed one - plus a fixed per-position embedding (word order, which LLM states carry)."""
-
-    def emb(name: str) -> np.ndarray:
-        if name not in table:
-            table[name] = rng.standard_normal(d).astype(np.float32)
-        return table[name]
-
     words = re.findall(r"[a-z]+", text.lower())
-    out = np.empty((max(1, len(words)), d), np.float32)
-    out[0] = 0.0
+    out = np.zeros((max(1, len(words)), space.d), np.float32)
     for i, w in enumerate(words):
         nxt = words[i + 1] if i + 1 < len(words) else ""
-        if f"colour:{w}" in table:
-            fact = emb(f"colour:{w}")
-        elif f"type:{w}" in table or f"type:{w} {nxt}" in table:
-            fact = emb(f"type:{w}" if f"type:{w}" in table else f"type:{w} {nxt}")
-        elif f"room:{w}" in table or f"room:{w} {nxt}" in table:
-            fact = emb(f"room:{w}" if f"room:{w}" in table else f"room:{w} {nxt}")
-        elif w in STAIRS:
-            fact = emb("kind:stairs")
-        elif w in DOORS:
-            fact = emb("kind:doorway")
-        else:
-            fact = emb(f"word:{w}")
-        out[i] = (fact + 0.5 * emb(f"position:{i}")) / np.sqrt(1.25)
+        names = [f"{kind}:{name}" for kind in ("colour", "type", "room") for name in (w, f"{w} {nxt}")]
+        known = next((n for n in names if n in space), None)  # colour first, then type, then room; one word first
+        if known is None:
+            known = "kind:stairs" if w in STAIRS else "kind:doorway" if w in DOORS else f"word:{w}"
+        out[i] = (space(known) + 0.5 * space(f"position:{i}")) / np.sqrt(1.25)
     return out
 
 
-def main() -> None:
+def write_oracle_store(store: Path, data_dir: Path, out: Path, tmp: Path, seed: int, text: str) -> int:
+    """Copy `store` to `tmp`, replace its latents (views; instructions too if `text` == "oracle"), rename it to
+    `out`; returns the number of facts and words embedded. Raises InputError on bad input."""
     import zarr
 
+    from pipeline.datadir import DataDir
     from pipeline.demo.captions import DemoLabeller
+    from pipeline.errors import InputError
     from pipeline.store import MANIFEST_FILE, LatentStore
+
+    if out.exists():
+        raise InputError(out, "already exists; choose a new path")
+    source = LatentStore(store)  # a clear error for a missing or unfinished store
+    labeller = DemoLabeller(data_dir)
+    shutil.copytree(source.path, tmp)
+    src = LatentStore(tmp)
+    n, q, d = src._views.shape
+    space = FactSpace(d, seed)
+    latents = np.zeros((n, q, d), np.float16)
+    done = 0
+    for scan, vp in sorted({(scan, vp) for scan, vp, _ in src.view_row}):
+        for lab in labeller.view_labels(scan, vp):
+            row = src.view_row.get((scan, vp, lab.view_index))
+            if row is not None:
+                latents[row] = fact_tokens(lab, space, q)
+                done += 1
+    if done != n:
+        raise InputError(store, f"{n - done} of {n} view rows have no demo-world label (is {data_dir} its world?)")
+    group = zarr.open_group(tmp, mode="r+", use_consolidated=False)
+    group["views/latents"][:] = latents
+    if text == "oracle":
+        data = DataDir(data_dir)
+        texts = {ep.instr_id: ep.instruction for split in src.splits for ep in data.episodes(split)}
+        ids = [str(x) for x in group["instructions/instr_id"][:]]
+        missing = [i for i in ids if i not in texts]
+        if missing:
+            raise InputError(store, f"instruction {missing[0]} is not in the splits' annotations of {data_dir}")
+        toks = [word_tokens(texts[i], space) for i in ids]
+        offsets = np.concatenate([[0], np.cumsum([len(t) for t in toks])])
+        arr = group["instructions/latents"]
+        arr.resize((int(offsets[-1]), d))
+        arr[:] = np.concatenate(toks).astype(np.float16)
+        group["instructions/offsets"][:] = offsets
+        group["instructions/done"].resize((-(-int(offsets[-1]) // arr.chunks[0]),))
+        group["instructions/done"][:] = 1
+    manifest = dict(src.manifest)
+    manifest["backbone"] = {**manifest["backbone"], "name": "oracle", "oracle_seed": seed, "oracle_text": text,
+                            "d_model": d, "source": str(store)}  # fmt: skip
+    group.attrs["manifest"] = manifest
+    zarr.consolidate_metadata(tmp)
+    (tmp / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2))
+    tmp.rename(out)
+    return len(space.table)
+
+
+def main() -> None:
+    from pipeline.errors import InputError
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--store", type=Path, default=REPO / "runs" / "demo" / "latents.zarr", help="extracted store to copy")
@@ -103,54 +150,16 @@ def main() -> None:
     p.add_argument("--text", choices=["store", "oracle"], default="store",
                    help="instruction latents: the store's own (default), or one token per word in the views' fact space")
     args = p.parse_args()
-    if args.out.exists():
-        sys.exit(f"{args.out}: already exists; choose a new path")
     t0 = time.perf_counter()
     tmp = args.out.with_name(args.out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(LatentStore(args.store).path, tmp)  # LatentStore: a clear error for a missing/unfinished store
-    src = LatentStore(tmp)
-    labeller = DemoLabeller(args.data_dir)
-    rng, table = np.random.default_rng(args.seed), {}
-    n, _, d = src._views.shape
-    scan_vps = sorted({(scan, vp) for scan, vp, _ in src.view_row})
-    latents = np.zeros((n, src._views.shape[1], d), np.float16)
-    done = 0
-    for scan, vp in scan_vps:
-        for lab in labeller.view_labels(scan, vp):
-            row = src.view_row.get((scan, vp, lab.view_index))
-            if row is not None:
-                latents[row] = fact_tokens(lab, d, table, rng, src._views.shape[1])
-                done += 1
-    if done != n:
-        sys.exit(f"{args.store}: {n - done} of {n} view rows have no demo-world label (is --data-dir its world?)")
-    group = zarr.open_group(tmp, mode="r+", use_consolidated=False)
-    group["views/latents"][:] = latents
-    if args.text == "oracle":
-        from pipeline.datadir import DataDir
-
-        data = DataDir(args.data_dir)
-        texts = {ep.instr_id: ep.instruction for split in src.splits for ep in data.episodes(split)}
-        ids = [str(x) for x in group["instructions/instr_id"][:]]
-        missing = [i for i in ids if i not in texts]
-        if missing:
-            sys.exit(f"{args.store}: instruction {missing[0]} is not in the splits' annotations of {args.data_dir}")
-        toks = [word_tokens(texts[i], d, table, rng) for i in ids]
-        offsets = np.concatenate([[0], np.cumsum([len(t) for t in toks])])
-        arr = group["instructions/latents"]
-        arr.resize((int(offsets[-1]), d))
-        arr[:] = np.concatenate(toks).astype(np.float16)
-        group["instructions/offsets"][:] = offsets
-        group["instructions/done"].resize((-(-int(offsets[-1]) // arr.chunks[0]),))
-        group["instructions/done"][:] = 1
-    manifest = dict(src.manifest)
-    manifest["backbone"] = {**manifest["backbone"], "name": "oracle", "oracle_seed": args.seed, "oracle_text": args.text,
-                          "d_model": d, "source": str(args.store)}
-    group.attrs["manifest"] = manifest
-    zarr.consolidate_metadata(tmp)
-    (tmp / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2))
-    tmp.rename(args.out)
-    print(json.dumps({"views": done, "facts_vocab": len(table), "seconds": round(time.perf_counter() - t0, 1), "out": str(args.out)}))
+    try:
+        vocab = write_oracle_store(args.store, args.data_dir, args.out, tmp, args.seed, args.text)
+    except InputError as e:  # one line, exit 2, no half-written copy left behind
+        shutil.rmtree(tmp, ignore_errors=True)
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    print(json.dumps({"facts_vocab": vocab, "seconds": round(time.perf_counter() - t0, 1), "out": str(args.out)}))
 
 
 if __name__ == "__main__":

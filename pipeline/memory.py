@@ -6,9 +6,8 @@ large frees, and the heap fragments, so a run's RSS crept up by ~0.25 GB per few
 2026-12-16: 2.63 -> 2.88 GB in 5 iterations). `malloc_trim(0)` after each iteration releases the free pages
 (a few ms) and kept the between-iteration RSS flat at 2.0 GB. Trimming every iteration has a cost, though: the
 next iteration page-faults its activations back in (up to ~10% of a demo-width iteration, 2026-12-16, within
-the run-to-run spread), so
-`HeapTrimmer` trims only once the RSS has grown by `slack` bytes since its last trim. A no-op where the C
-library is not glibc.
+the run-to-run spread), so `HeapTrimmer` trims only once the RSS has grown by `slack` bytes since its last trim.
+A no-op where the C library is not glibc.
 """
 
 from __future__ import annotations
