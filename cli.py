@@ -281,6 +281,9 @@ def pretrain_tiny(
     steps: Annotated[int, typer.Option(help="optimizer steps")] = 600,
     world_seed: Annotated[int, typer.Option(help="seed of the separate demo world learnt from")] = 1000,
     seed: Annotated[int, typer.Option(help="sample order seed")] = 0,
+    align_weight: Annotated[
+        float, typer.Option(help="weight of the view-phrase alignment loss (0: the shipped recipe)")
+    ] = 0.0,
 ) -> None:
     """Pre-train the tiny InstructBLIP (all of it) on a separate demo world: the demo's stand-in for the public
     checkpoint, shipped as the `tiny` preset."""
@@ -288,7 +291,10 @@ def pretrain_tiny(
 
     if steps < 1:
         raise InputError("--steps", f"expected >= 1, got {steps}")
-    pretrain_tiny(PretrainConfig(steps=steps, seed=seed, world_seed=world_seed), out, eval_data_dir, echo=typer.echo)
+    if not align_weight >= 0:  # also refuses nan
+        raise InputError("--align-weight", f"expected >= 0, got {align_weight}")
+    cfg = PretrainConfig(steps=steps, seed=seed, world_seed=world_seed, align_weight=align_weight)
+    pretrain_tiny(cfg, out, eval_data_dir, echo=typer.echo)
 
 
 @app.command("tune-qformer")

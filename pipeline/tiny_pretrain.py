@@ -19,6 +19,17 @@ the stage-1 prompt of a NavGPT-Instruct record of that separate world with every
 `llm_thought`. Without images the LLM can only learn the wording and what the instruction and the headings tell;
 which room each candidate leads to is in the views, which it gets only through the Q-former - what stage 1 has to
 learn. Same data, seed and thread count -> the same weights (no dropout, fixed sample order).
+
+An alignment loss (`alignment_loss`, weight `align_weight`) puts the view latents and the instruction latents in one
+space, as the policy reads them: the LLM-encoder states at a view's 32 placeholders (the store's view latent) and
+those of a phrase naming one thing the view shows ("the kitchen", "the red table"), encoded in the navigation
+prompt exactly as an instruction is, are pulled together against the other views and phrases of the batch
+(symmetric InfoNCE, CLIP-style, several positives per row). Without it the tiny VLM *says* where a view leads, but
+its view latents and the words of an instruction live in unrelated spaces: with perfect (oracle) view latents in
+such a space the policy gained nothing over the blind control, with view and word latents in one space it gained
+7-13 SR (README, "Where the vision gap is lost"). The public InstructBLIP gets a shared space from its own
+image-text pre-training (BLIP-2 stage 1: image-text contrastive + matching + generation); this is our small
+counterpart of the contrastive part.
 """
 
 from __future__ import annotations
@@ -32,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from pipeline import prompts
 from pipeline.demo.captions import DemoLabeller, ViewLabels
@@ -59,10 +71,13 @@ class PretrainConfig:
     eval_split: str = "val_unseen"  # caption accuracy measured on this split of the --eval-data-dir world
     eval_views: int = 256
     max_views: int = 0  # training views kept (0 = all; a seeded subset, for tests)
+    align_weight: float = 0.0  # view-phrase alignment loss weight (0, the shipped `tiny`: captions and reasoning only)
+    align_temperature: float = 0.1  # InfoNCE temperature on cosine similarities
     bf16: bool = field(default_factory=bf16_is_fast)  # autocast where bf16 is native (pipeline.precision); fp32 weights
 
     def __post_init__(self) -> None:
-        if min(self.steps, self.batch_size, self.eval_views) < 1 or self.lr <= 0:
+        if min(self.steps, self.batch_size, self.eval_views) < 1 or self.lr <= 0 or self.align_weight < 0 \
+                or self.align_temperature <= 0:
             raise ValueError(f"invalid pre-training settings: {self}")
 
 
@@ -108,6 +123,49 @@ def caption_scores(texts: list[str], labels: list[ViewLabels]) -> dict[str, floa
     n = max(len(texts), 1)
     return {"destination_acc": 100 * where_ok / n, "object_recall": 100 * hit / max(truth, 1),
             "object_precision": 100 * hit / max(named, 1)}  # fmt: skip
+
+
+def pooled_view_latents(vlm, view_tokens: torch.Tensor) -> torch.Tensor:
+    """Mean over the 32 placeholders of the store's view latents of these image tokens. [n, d], autograd on."""
+    return vlm.view_hidden(view_tokens).mean(1)
+
+
+def pooled_phrase_latents(vlm, phrases: list[str]) -> torch.Tensor:
+    """Mean of the instruction latents of each phrase (encoded in the navigation prompt). [n, d], autograd on."""
+    hidden, spans = vlm.instruction_hidden(phrases)
+    return torch.stack([hidden[i, s + 1 : e].mean(0) for i, (s, e) in enumerate(spans)])
+
+
+def info_nce(a: torch.Tensor, b: torch.Tensor, positive: torch.Tensor, temperature: float) -> torch.Tensor:
+    """Symmetric InfoNCE between rows of `a` [n, d] and `b` [m, d] on cosine similarity; `positive` [n, m] bool marks
+    every matching pair (each row and column has at least one), the target spreads evenly over them."""
+    logits = F.normalize(a.float(), dim=-1) @ F.normalize(b.float(), dim=-1).T / temperature  # [n, m]
+    pos = positive.float()
+    a2b = -(F.log_softmax(logits, 1) * pos / pos.sum(1, keepdim=True)).sum(1).mean()
+    b2a = -(F.log_softmax(logits, 0) * pos / pos.sum(0, keepdim=True)).sum(0).mean()
+    return (a2b + b2a) / 2
+
+
+def alignment_loss(vlm, view_tokens: torch.Tensor, labels: list[ViewLabels], rng: np.random.Generator,
+                   temperature: float) -> torch.Tensor:  # fmt: skip
+    """One phrase per view, drawn from its facts; a view matches every phrase of the batch that it shows."""
+    phrases = [lab.facts()[rng.integers(len(lab.facts()))] for lab in labels]
+    positive = torch.tensor([[p in lab.facts() for p in phrases] for lab in labels])  # [n, n], diagonal true
+    return info_nce(pooled_view_latents(vlm, view_tokens), pooled_phrase_latents(vlm, phrases), positive, temperature)
+
+
+@torch.inference_mode()
+def fact_retrieval(vlm, pixels: torch.Tensor, labels: list[ViewLabels], batch: int = 64) -> dict[str, float]:
+    """Held-out alignment: for each view, is the phrase (among every fact phrase of these views) whose latent is
+    nearest to its view latent one of its facts? Percent of views; `chance` is the same for a random ranking."""
+    phrases = sorted({f for lab in labels for f in lab.facts()})
+    views = torch.cat([pooled_view_latents(vlm, vlm.image_tokens(pixels[i : i + batch].float(), prompts.VIEW_QUERY))
+                       for i in range(0, len(pixels), batch)])  # fmt: skip
+    text = pooled_phrase_latents(vlm, phrases)
+    best = (F.normalize(views.float(), dim=-1) @ F.normalize(text.float(), dim=-1).T).argmax(1)
+    hit = sum(phrases[int(j)] in lab.facts() for j, lab in zip(best, labels, strict=True))
+    chance = float(np.mean([len(set(lab.facts())) / len(phrases) for lab in labels]))
+    return {"fact_top1": 100 * hit / max(len(labels), 1), "chance": 100 * chance}
 
 
 def _reasoning_texts(world: Path) -> list[tuple[str, str]]:
@@ -163,13 +221,13 @@ def pretrain_tiny(cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | Path
     t_data = time.perf_counter() - t0
     echo(f"{len(labels)} views and {len(thoughts)} reasoning texts of the world of seed {cfg.world_seed}; "
          f"{len(held)} held-out views; prepared in {t_data:.0f} s")  # fmt: skip
-    before = caption_scores(describe(vlm, held_px), held) if held else None
+    before = {**caption_scores(describe(vlm, held_px), held), **fact_retrieval(vlm, held_px, held)} if held else None
 
     model = vlm.model
     torch.manual_seed(cfg.seed)
     model.train().requires_grad_(True)
     opt = torch.optim.AdamW(param_groups(model.named_parameters(), cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.999))
-    t1, losses = time.perf_counter(), []
+    t1, losses, align = time.perf_counter(), [], []
     for step in range(cfg.steps):
         for g in opt.param_groups:
             g["lr"] = warmup_cosine_lr(step, cfg.steps, cfg.lr, cfg.warmup_steps)
@@ -177,8 +235,18 @@ def pretrain_tiny(cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | Path
         tasks = rng.integers(len(QUESTIONS), size=cfg.batch_size)
         qtext, prompt, target = zip(*(task_text(labels[i], int(t)) for i, t in zip(idx, tasks, strict=True)), strict=True)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            toks = vlm.encode_images(pixels[torch.as_tensor(idx)].float(), list(qtext))
-            loss = vlm.lm_loss(prompt, toks, target)
+            px = pixels[torch.as_tensor(idx)].float()
+            if not cfg.align_weight:
+                toks = vlm.encode_images(px, list(qtext))
+                loss = vlm.lm_loss(prompt, toks, target)
+            else:
+                feats = vlm.vit_forward(px)  # one ViT pass for both Q-former texts
+                toks = vlm.encode_images(None, list(qtext), vit_features=feats)
+                loss = vlm.lm_loss(prompt, toks, target)
+                view_toks = vlm.encode_images(None, prompts.VIEW_QUERY, vit_features=feats)
+                a = alignment_loss(vlm, view_toks, [labels[i] for i in idx], rng, cfg.align_temperature)
+                loss = loss + cfg.align_weight * a
+                align.append(a.item())
             if thoughts:
                 pick = rng.integers(len(thoughts), size=cfg.text_batch_size)
                 loss = loss + vlm.lm_loss([thoughts[i][0] for i in pick], None, [thoughts[i][1] for i in pick])
@@ -189,22 +257,26 @@ def pretrain_tiny(cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | Path
         losses.append(loss.item())
         if (step + 1) % 100 == 0 or step + 1 == cfg.steps:
             rate = (step + 1) * cfg.batch_size / (time.perf_counter() - t1)
-            echo(f"step {step + 1}/{cfg.steps}  loss {np.mean(losses[-100:]):.3f}  {rate:.0f} samples/s")
+            a_txt = f" (alignment {np.mean(align[-100:]):.3f})" if align else ""
+            echo(f"step {step + 1}/{cfg.steps}  loss {np.mean(losses[-100:]):.3f}{a_txt}  {rate:.0f} samples/s")
     t_train = time.perf_counter() - t1
     model.eval().requires_grad_(False)
-    after = caption_scores(describe(vlm, held_px), held) if held else None
+    after = {**caption_scores(describe(vlm, held_px), held), **fact_retrieval(vlm, held_px, held)} if held else None
     summary = {
         "recipe": asdict(cfg),
         "base": base,
         "data": {"world": f"demo world, seed {cfg.world_seed}, size {cfg.world_size}", "train_views": len(labels),
                  "reasoning_texts": len(thoughts), "held_out": f"{len(held)} views of {eval_dir} {cfg.eval_split}"},  # fmt: skip
         "first_loss": losses[0],
+        "first_alignment_loss": align[0] if align else None,
+        "final_alignment_loss": float(np.mean(align[-max(1, min(100, cfg.steps // 4)) :])) if align else None,
         "final_loss": float(np.mean(losses[-max(1, min(100, cfg.steps // 4)) :])),
         "held_out_before": before,
         "held_out_after": after,
         "seconds": {"render": round(t_data, 1), "train": round(t_train, 1)},
         "threads": torch.get_num_threads(),
-        "command": f"navgpt2 pretrain-tiny --out {out_dir}" + (f" --eval-data-dir {eval_dir}" if eval_dir else ""),
+        "command": f"navgpt2 pretrain-tiny --out {out_dir}" + (f" --eval-data-dir {eval_dir}" if eval_dir else "")
+                   + (f" --align-weight {cfg.align_weight:g}" if cfg.align_weight else ""),
     }
     vlm.save(out_dir, extra={"pretrain": summary})
     echo(json.dumps({"held_out_before": before, "held_out_after": after}))

@@ -469,6 +469,10 @@ class FrozenVLM:
     @torch.inference_mode()
     def vit_features(self, pixel_values: torch.Tensor) -> torch.Tensor:
         """ViT patch features before the final LayerNorm, as precomputed feature files hold them. [n, 257, Dv]"""
+        return self.vit_forward(pixel_values)
+
+    def vit_forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        """`vit_features` with autograd: one ViT pass that several Q-former texts can share (tiny pre-training)."""
         vm = self.model.vision_model
         x = vm.embeddings(pixel_values.to(self.device, self.dtype))
         return vm.encoder(inputs_embeds=x).last_hidden_state
@@ -587,12 +591,15 @@ class FrozenVLM:
                      vit_features: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:  # fmt: skip
         """The LLM's hidden states at the 32 placeholders of the view prompt `[IMG]<image>x32[/IMG]`.
         [n, 32, d_model] float32 on CPU."""
-        tokens = self.image_tokens(pixel_values, query_text, vit_features)  # [n, 32, d]
+        return self.view_hidden(self.image_tokens(pixel_values, query_text, vit_features)).float().cpu()
+
+    def view_hidden(self, tokens: torch.Tensor) -> torch.Tensor:
+        """`view_latents` of given image tokens [n, 32, d], with autograd (the tiny pre-training aligns them)."""
         n = tokens.shape[0]
         ids = self.tokenizer([prompts.view_prompt(self.num_query_tokens)], return_tensors="pt")["input_ids"]
         ids = ids.expand(n, -1).to(self.device)  # [n, T]
         hidden = self._hidden(self.embed(ids, tokens), torch.ones_like(ids))  # [n, T, d]
-        return hidden[ids == self.placeholder_id].view(n, self.num_query_tokens, self.d_model).float().cpu()
+        return hidden[ids == self.placeholder_id].view(n, self.num_query_tokens, self.d_model)
 
     def instruction_token_ids(self, instructions: Sequence[str]) -> list[list[int]]:
         """The LLM token ids strictly between `[INST]` and `[/INST]` of each navigation prompt."""
@@ -612,11 +619,16 @@ class FrozenVLM:
         instruction; batched with right padding (equal to unbatched: T5's encoder masks pads, LLaMA is causal)."""
         if not instructions:
             return []
+        hidden, spans = self.instruction_hidden(instructions)
+        hidden = hidden.float().cpu()
+        return [hidden[i, s + 1 : e].clone() for i, (s, e) in enumerate(spans)]
+
+    def instruction_hidden(self, instructions: Sequence[str]) -> tuple[torch.Tensor, list[tuple[int, int]]]:
+        """Hidden states of the padded navigation prompts [B, T, d] (autograd on) and each one's marker span."""
         enc = self.tokenizer([prompts.instruction_prompt(s) for s in instructions], padding="longest",
                              return_tensors="pt")  # fmt: skip
-        hidden = self._hidden(self.embed(enc["input_ids"]), enc["attention_mask"]).float().cpu()  # [B, T, d]
-        spans = self._marker_spans(enc["input_ids"].tolist(), instructions)
-        return [hidden[i, s + 1 : e].clone() for i, (s, e) in enumerate(spans)]
+        hidden = self._hidden(self.embed(enc["input_ids"]), enc["attention_mask"])  # [B, T, d]
+        return hidden, self._marker_spans(enc["input_ids"].tolist(), instructions)
 
     @torch.inference_mode()
     def generate(self, prompt: str, image_tokens: torch.Tensor, num_beams: int = 5, repetition_penalty: float = 1.5,

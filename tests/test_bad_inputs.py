@@ -417,6 +417,12 @@ def _(root, bb):
     return _extract(root, bb, "--dtype", "bf16, fp32", extra=("--dtype", "fp8"))
 
 
+@case("cli_align_weight_negative")
+def _(root, bb):
+    out = root / "out" / "tiny"
+    return Case(["pretrain-tiny", "--out", str(out), "--align-weight", "-1"], "--align-weight", ">= 0", out)
+
+
 # ---------------------------------------------------------------- stores (navgpt2 extract)
 
 

@@ -56,6 +56,24 @@ def test_caption_text():
     assert v.caption() == "This way leads to the kitchen and a doorway to the hallway. I can see a red table and a blue sofa."
     assert v.where_text() == "To the kitchen and a doorway to the hallway."
     assert ViewLabels("s", "v", 12, (Leads("stairs", ""),), ()).objects_text() == "I see no furniture."
+    assert v.facts() == ("the kitchen", "a doorway to the hallway", "the red table", "the blue sofa")
+
+
+def test_info_nce_values():
+    import torch
+
+    from pipeline.tiny_pretrain import info_nce
+
+    eye = torch.eye(2)
+    # logits [[1, 0], [0, 1]] at temperature 1: each row and column -log(e / (e + 1))
+    assert info_nce(eye, eye, torch.eye(2, dtype=torch.bool), 1.0).item() == pytest.approx(math.log1p(math.exp(-1)))
+    assert info_nce(eye, eye.flip(0), torch.eye(2, dtype=torch.bool), 1.0).item() == pytest.approx(math.log1p(math.e))
+    # two positives in row 0: the target is half on each column; scale does not matter (cosine)
+    pos = torch.tensor([[True, True], [False, True]])
+    b = torch.tensor([[3.0, 0.0], [0.0, 5.0]])
+    want_rows = (-0.5 * (math.log(math.e / (math.e + 1)) + math.log(1 / (math.e + 1))) - math.log(math.e / (math.e + 1))) / 2
+    want_cols = (-math.log(math.e / (math.e + 1)) - 0.5 * (math.log(1 / (math.e + 1)) + math.log(math.e / (math.e + 1)))) / 2
+    assert info_nce(eye, b, pos, 1.0).item() == pytest.approx((want_rows + want_cols) / 2)
 
 
 def test_pretraining_is_deterministic_and_learns(tiny_world, tmp_path):
@@ -64,11 +82,12 @@ def test_pretraining_is_deterministic_and_learns(tiny_world, tmp_path):
     from pipeline.tiny_pretrain import PretrainConfig, pretrain_tiny
 
     cfg = PretrainConfig(steps=12, batch_size=8, text_batch_size=2, lr=2e-3, warmup_steps=2, eval_views=8, max_views=48,
-                         world_seed=5, world_size="tiny")  # fmt: skip
+                         world_seed=5, world_size="tiny", align_weight=1.0)  # fmt: skip
     runs = [pretrain_tiny(cfg, tmp_path / f"run{i}", tiny_world, echo=lambda *_: None) for i in range(2)]
     a, b = (load_file(tmp_path / f"run{i}" / "model.safetensors") for i in range(2))
     assert a.keys() == b.keys() and all(bool((a[k] == b[k]).all()) for k in a)
     assert runs[0]["final_loss"] == runs[1]["final_loss"] < 0.8 * runs[0]["first_loss"]
+    assert runs[0]["final_alignment_loss"] < runs[0]["first_alignment_loss"]
     vlm = FrozenVLM.load(tmp_path / "run0")  # a normal backbone dir: NavGPT-2's tokens are already in it
     assert vlm.new_token_ids == [] and vlm.placeholder_id == vlm.tokenizer.convert_tokens_to_ids("<image>")
 

@@ -59,6 +59,11 @@ class ViewLabels(NamedTuple):
     def where_text(self) -> str:
         return "To " + " and ".join(lead.phrase() for lead in self.leads) + "."
 
+    def facts(self) -> tuple[str, ...]:
+        """Each thing the view shows as an instruction would name it ("the kitchen", "the red table"): the texts the
+        tiny VLM's view latents are aligned with (`pipeline.tiny_pretrain.alignment_loss`)."""
+        return tuple(lead.phrase() for lead in self.leads) + tuple(f"the {o}" for o in self.objects)
+
 
 class DemoLabeller:
     """Labels of demo-world views, from the world files of a data dir written by `navgpt2 demo-world`."""

@@ -1,0 +1,104 @@
+"""Diagnostic: are a store's view latents and instruction latents in one space, word by word?
+
+For every ground-truth step of a demo split (the view in which the next path node is seen from the current one),
+the cosine similarity between the view's latent (mean of its 32 tokens) and each token of the episode's
+instruction latents; a step counts as grounded when the most similar token is a word that names the step's target
+(`DemoLabeller.target_words`: its room type, "doorway", "stairs", or the type of an object shown in the view;
+"room" itself does not count); a word the tiny tokenizer splits ("Ġp" "ink") counts at each of its tokens.
+`chance` is the share of instruction tokens that are such words (the expected score of a random token).
+A policy's cross-attention from a node to the instruction can only find "the pink sofa" by similarity if
+something like this holds after its learned projections; this measures it before any projection.
+
+Run: .venv/bin/python benchmarks/latent_grounding.py --store runs/demo/latents.zarr --data-dir demo
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def token_words(tokens: list[str]) -> list[str]:
+    """The whole word each (byte-level BPE) token belongs to, lower case: ["Ġp", "ink"] -> ["pink", "pink"]."""
+    groups: list[list[int]] = []
+    for i, t in enumerate(tokens):
+        if not groups or t.startswith("Ġ") or not t.isalpha() or not tokens[i - 1][-1:].isalpha():
+            groups.append([])
+        groups[-1].append(i)
+    out = [""] * len(tokens)
+    for g in groups:
+        word = "".join(tokens[i] for i in g).lstrip("Ġ").lower()
+        for i in g:
+            out[i] = word
+    return out
+
+
+def step_scores(view: np.ndarray, tokens: np.ndarray, words: list[str], target: set[str]) -> tuple[bool, float]:
+    """(is the token nearest to the pooled view a target word, share of target words among the tokens)."""
+    v = view.astype(np.float32).mean(0)
+    t = tokens.astype(np.float32)
+    sim = t @ v / (np.linalg.norm(t, axis=1) * np.linalg.norm(v) + 1e-8)
+    is_target = np.array([any(t in w for t in target) for w in words])  # "downstairs" names the stairs
+    return bool(is_target[int(sim.argmax())]), float(is_target.mean())
+
+
+def grounding(store_path: Path, data_dir: Path, split: str, backbone: str, limit: int) -> dict:
+    from pipeline.candidates import viewpoint_candidates
+    from pipeline.demo.captions import DemoLabeller
+    from pipeline.errors import InputError
+    from pipeline.store import LatentStore
+    from pipeline.vlm import FrozenVLM, resolve_backbone
+
+    store = LatentStore(store_path)
+    store.require_split(split)
+    labeller = DemoLabeller(data_dir)
+    vlm = FrozenVLM.load(resolve_backbone(backbone))
+    episodes = labeller.data.episodes(split)[: limit or None]
+    ids = vlm.instruction_token_ids([ep.instruction for ep in episodes])
+    hits, chance, n = 0, 0.0, 0
+    for ep, tids in zip(episodes, ids, strict=True):
+        tokens = store.instruction_latents(ep.instr_id)
+        if len(tids) != len(tokens):
+            raise InputError(store_path, f"{ep.instr_id}: {len(tokens)} latent tokens, the {backbone} tokenizer gives "
+                                         f"{len(tids)} (a store of another tokenizer?)")  # fmt: skip
+        words = token_words(vlm.tokenizer.convert_ids_to_tokens(tids))
+        graph = labeller.data.graph(ep.scan)
+        for a, b in zip(ep.path[:-1], ep.path[1:], strict=True):
+            cand = next(c for c in viewpoint_candidates(graph, a) if c.viewpoint == b)
+            view = store.view_latents([store.view_row[(ep.scan, a, cand.view_index)]])[0]
+            target = {w for phrase in labeller.target_words(ep.scan, a, b) for w in phrase.split() if w != "room"}
+            hit, share = step_scores(view, tokens, words, target)
+            hits, chance, n = hits + hit, chance + share, n + 1
+    return {"store": str(store_path), "split": split, "steps": n, "grounded_top1": 100 * hits / max(n, 1),
+            "chance": 100 * chance / max(n, 1)}  # fmt: skip
+
+
+def main() -> None:
+    from pipeline.errors import InputError
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--store", type=Path, default=REPO / "runs" / "demo" / "latents.zarr")
+    p.add_argument("--data-dir", type=Path, default=REPO / "demo")
+    p.add_argument("--split", default="val_unseen")
+    p.add_argument("--backbone", default="tiny", help="whose tokenizer made the store's instruction latents")
+    p.add_argument("--limit", type=int, default=0, help="first N episodes (0: all)")
+    args = p.parse_args()
+    t0 = time.perf_counter()
+    try:
+        out = grounding(args.store, args.data_dir, args.split, args.backbone, args.limit)
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    print(json.dumps({**out, "seconds": round(time.perf_counter() - t0, 1)}))
+
+
+if __name__ == "__main__":
+    main()
