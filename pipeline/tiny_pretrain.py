@@ -29,7 +29,9 @@ its view latents and the words of an instruction live in unrelated spaces: with 
 such a space the policy gained nothing over the blind control, with view and word latents in one space it gained
 7-13 SR (README, "Where the vision gap is lost"). The public InstructBLIP gets a shared space from its own
 image-text pre-training (BLIP-2 stage 1: image-text contrastive + matching + generation); this is our small
-counterpart of the contrastive part.
+counterpart of the contrastive part. Measured (README): with weight 1 the nearest fact phrase of an unseen view is
+one of its facts 82% of the time (3% without), and the policy trained on those latents is still no better than
+the blind one on unseen houses, so the shipped `tiny` keeps weight 0 and every figure measured with it.
 """
 
 from __future__ import annotations
