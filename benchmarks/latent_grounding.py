@@ -44,9 +44,9 @@ def token_words(tokens: list[str]) -> list[str]:
 def step_scores(view: np.ndarray, tokens: np.ndarray, words: list[str], target: set[str]) -> tuple[bool, float]:
     """(is the token nearest to the pooled view a target word, share of target words among the tokens)."""
     v = view.astype(np.float32).mean(0)
-    t = tokens.astype(np.float32)
-    sim = t @ v / (np.linalg.norm(t, axis=1) * np.linalg.norm(v) + 1e-8)
-    is_target = np.array([any(t in w for t in target) for w in words])  # "downstairs" names the stairs
+    toks = tokens.astype(np.float32)
+    sim = toks @ v / (np.linalg.norm(toks, axis=1) * np.linalg.norm(v) + 1e-8)
+    is_target = np.array([any(name in w for name in target) for w in words])  # "downstairs" names the stairs
     return bool(is_target[int(sim.argmax())]), float(is_target.mean())
 
 

@@ -78,7 +78,7 @@ class PretrainConfig:
     bf16: bool = field(default_factory=bf16_is_fast)  # autocast where bf16 is native (pipeline.precision); fp32 weights
 
     def __post_init__(self) -> None:
-        if min(self.steps, self.batch_size, self.eval_views) < 1 or self.lr <= 0 or self.align_weight < 0 \
+        if min(self.steps, self.batch_size, self.eval_views) < 1 or self.lr <= 0 or not self.align_weight >= 0 \
                 or self.align_temperature <= 0:
             raise ValueError(f"invalid pre-training settings: {self}")
 
@@ -161,8 +161,7 @@ def fact_retrieval(vlm, pixels: torch.Tensor, labels: list[ViewLabels], batch: i
     """Held-out alignment: for each view, is the phrase (among every fact phrase of these views) whose latent is
     nearest to its view latent one of its facts? Percent of views; `chance` is the same for a random ranking."""
     phrases = sorted({f for lab in labels for f in lab.facts()})
-    views = torch.cat([pooled_view_latents(vlm, vlm.image_tokens(pixels[i : i + batch].float(), prompts.VIEW_QUERY))
-                       for i in range(0, len(pixels), batch)])  # fmt: skip
+    views = torch.cat([vlm.view_latents(pixels[i : i + batch].float()).mean(1) for i in range(0, len(pixels), batch)])
     text = pooled_phrase_latents(vlm, phrases)
     best = (F.normalize(views.float(), dim=-1) @ F.normalize(text.float(), dim=-1).T).argmax(1)
     hit = sum(phrases[int(j)] in lab.facts() for j, lab in zip(best, labels, strict=True))
@@ -238,13 +237,10 @@ def pretrain_tiny(cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | Path
         qtext, prompt, target = zip(*(task_text(labels[i], int(t)) for i, t in zip(idx, tasks, strict=True)), strict=True)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
             px = pixels[torch.as_tensor(idx)].float()
-            if not cfg.align_weight:
-                toks = vlm.encode_images(px, list(qtext))
-                loss = vlm.lm_loss(prompt, toks, target)
-            else:
-                feats = vlm.vit_forward(px)  # one ViT pass for both Q-former texts
-                toks = vlm.encode_images(None, list(qtext), vit_features=feats)
-                loss = vlm.lm_loss(prompt, toks, target)
+            feats = vlm.vit_forward(px) if cfg.align_weight else None  # one ViT pass for both Q-former texts
+            toks = vlm.encode_images(px, list(qtext), vit_features=feats)  # given features win over pixels
+            loss = vlm.lm_loss(prompt, toks, target)
+            if feats is not None:
                 view_toks = vlm.encode_images(None, prompts.VIEW_QUERY, vit_features=feats)
                 a = alignment_loss(vlm, view_toks, [labels[i] for i in idx], rng, cfg.align_temperature)
                 loss = loss + cfg.align_weight * a
