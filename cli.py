@@ -49,12 +49,19 @@ def _cli(fn):
     return wrapper
 
 
+def _check_size(size: str) -> None:
+    from pipeline.demo.world import SIZES
+
+    if size not in SIZES:
+        raise InputError("--size", f"expected one of {', '.join(SIZES)}, got {size!r}")
+
+
 @app.command("demo-world")
 @_cli
 def demo_world(
     out: Annotated[Path, typer.Option(help="data dir to write")] = DEMO_DIR,
     seed: Annotated[int, typer.Option(help="world seed (same seed -> byte-identical files)")] = 0,
-    size: Annotated[str, typer.Option(help="default | tiny")] = "default",
+    size: Annotated[str, typer.Option(help="default | tiny | large (4x the training houses)")] = "default",
     preview: Annotated[Path | None, typer.Option(help="also write floor-plan and view PNGs here")] = None,
     aug_paths: Annotated[
         int, typer.Option(help="also write annotations/R2R_aug.json: this many extra paths per training house")
@@ -64,9 +71,7 @@ def demo_world(
     from pipeline.demo import generate_world
     from pipeline.demo.augment import write_augmentation
     from pipeline.demo.preview import write_previews
-
-    if size not in ("default", "tiny"):
-        raise InputError("--size", f"expected default or tiny, got {size!r}")
+    _check_size(size)
     if aug_paths < 0:  # before the world is written or printed
         raise InputError("--aug-paths", f"expected a positive number of paths per house, got {aug_paths}")
     typer.echo(str(generate_world(out, seed=seed, size=size)))
@@ -331,13 +336,14 @@ def demo(
     world: Annotated[Path, typer.Option(help="demo world dir")] = DEMO_DIR,
     run: Annotated[Path, typer.Option(help="store and policy run dir")] = RUN.parent,
     seed: Annotated[int, typer.Option(help="world and training seed")] = 0,
-    size: Annotated[str, typer.Option(help="default | tiny")] = "default",
+    size: Annotated[str, typer.Option(help="default | tiny | large")] = "default",
     workers: Annotated[int, typer.Option(help="extraction dask workers (0: this process)")] = 0,
     iterations: Annotated[int | None, typer.Option(help="override the demo preset's iterations")] = None,
 ) -> None:
     """The main job: demo world -> extract latents -> train the policy -> evaluate on val_unseen (resumable)."""
     from policy.demo_job import DemoConfig, run_demo
 
+    _check_size(size)
     typer.echo(run_demo(DemoConfig(world, run, seed, size, workers, iterations=iterations), echo=typer.echo))
 
 

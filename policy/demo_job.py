@@ -19,7 +19,7 @@ class DemoConfig:
     world: Path = Path("demo")  # where the demo world is written
     run: Path = Path("runs/demo")  # store (latents.zarr) and policy run (policy/) go here
     seed: int = 0  # world and training seed
-    size: str = "default"  # demo world size: default | tiny
+    size: str = "default"  # demo world size: default | tiny | large
     workers: int = 0  # extraction: dask workers (0 = this process)
     preset: Path = PRESET  # TrainConfig JSON
     iterations: int | None = None  # override the preset's iterations

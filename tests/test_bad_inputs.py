@@ -423,6 +423,19 @@ def _(root, bb):
     return Case(["pretrain-tiny", "--out", str(out), "--align-weight", "-1"], "--align-weight", ">= 0", out)
 
 
+@case("cli_world_size_unknown")
+def _(root, bb):
+    out = root / "out" / "world"
+    return Case(["demo-world", "--out", str(out), "--size", "huge"], "--size", "default, tiny, large", out)
+
+
+@case("cli_demo_size_unknown")
+def _(root, bb):
+    out = root / "out" / "demo"
+    return Case(["demo", "--world", str(out / "world"), "--run", str(out / "run"), "--size", "huge"], "--size",
+                "default, tiny, large", out)  # fmt: skip
+
+
 # ---------------------------------------------------------------- stores (navgpt2 extract)
 
 

@@ -44,6 +44,21 @@ def test_other_seed_differs_and_existing_world_is_reused(world_dir, tmp_path):
         generate_world(world_dir, seed=5, size="tiny")
 
 
+def test_more_houses_keep_the_first_ones():
+    """`--size large` claims its first houses are the default world's training houses: houses are drawn in
+    order from one generator, so a longer list starts with the shorter one."""
+    from dataclasses import replace
+
+    from pipeline.demo.world import SIZES, make_houses
+
+    small = replace(SIZES["tiny"], train_houses=1, unseen_houses=0, test_houses=1)
+    big = replace(small, train_houses=3)
+    a, b = make_houses(7, small), make_houses(7, big)
+    assert [h.scan for h in b[:2]] == [h.scan for h in a]
+    assert b[1].world == a[1].world and b[1].edges == a[1].edges
+    assert len({h.scan for h in b}) == 4
+
+
 def test_layout_and_stats(world_dir):
     stats = json.loads((world_dir / "world" / "stats.json").read_text())
     scans = (world_dir / "connectivity" / "scans.txt").read_text().split()

@@ -1,0 +1,93 @@
+"""Diagnostic: how a checkpoint's greedy episodes end, to tell a lost STOP from a longer search.
+
+For each checkpoint, greedy rollouts (as `navgpt2 evaluate`) over a split, reporting per episode: decisions made,
+whether the last one was the predicted STOP (else the episode ran out of steps or of unvisited nodes and the agent
+went to the visited node of highest stop probability, the official end rule), and viewpoints moved through per
+decision (a chosen ghost node several hops away is reached along the partial-graph shortest path; the end rule's
+move counts too). README, "BC +
+DAgger from a BC checkpoint", reads BC against BC + DAgger with it.
+
+Run: .venv/bin/python benchmarks/greedy_decisions.py --store runs/demo/latents.zarr --data-dir demo \
+         RUN_A/best.safetensors RUN_B/best.safetensors
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def episode_ends(log, n_episodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per episode of one rollout's DecisionLog: (decisions made, was the last one STOP)."""
+    ep = np.asarray(log.episode)
+    decisions = np.bincount(ep, minlength=n_episodes)
+    last = np.full(n_episodes, -1)
+    last[ep] = np.arange(len(ep))  # later decisions overwrite earlier ones
+    stopped = np.array([s >= 0 and log.chosen[s] is None for s in last])
+    return decisions, stopped
+
+
+def decisions_report(checkpoint: Path, store_path: Path, data_dir: Path, split: str, batch: int, limit: int) -> dict:
+    import torch
+
+    from pipeline.datadir import DataDir
+    from pipeline.store import LatentStore
+    from policy.checkpoint import load_policy
+    from policy.env import NavEnv
+    from policy.rollout import rollout
+
+    latents = LatentStore(store_path)
+    latents.require_split(split)
+    model, meta = load_policy(checkpoint, latents)
+    model.eval()
+    data = DataDir(data_dir)
+    episodes = sorted(data.episodes(split)[: limit or None], key=lambda e: e.scan)
+    env = NavEnv(data, latents, blind=meta.train.blind)
+    dec, stop, hops = [], [], []
+    with torch.no_grad():
+        for k in range(0, len(episodes), batch):
+            part = episodes[k : k + batch]
+            res = rollout(model, env, part, "argmax", max_steps=meta.train.max_steps, bf16=meta.train.bf16)
+            d, s = episode_ends(res.log, len(part))
+            dec.append(d)
+            stop.append(s)
+            # viewpoints moved through per decision: the trajectory (every hop, the start included) over decisions
+            hops.append([(len(t["trajectory"]) - 1) / max(n, 1) for t, n in zip(res.trajectories(), d, strict=True)])
+    dec, stop, hops = np.concatenate(dec), np.concatenate(stop), np.concatenate(hops)
+    return {"checkpoint": str(checkpoint), "split": split, "episodes": len(dec),
+            "decisions_per_episode": round(float(dec.mean()), 2), "stopped_pct": round(100 * float(stop.mean()), 1),
+            "hit_max_steps_pct": round(100 * float((dec >= meta.train.max_steps).mean()), 1),
+            "hops_per_decision": round(float(hops.mean()), 3)}  # fmt: skip
+
+
+def main() -> None:
+    from pipeline.errors import InputError
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("checkpoints", type=Path, nargs="+")
+    p.add_argument("--store", type=Path, default=REPO / "runs" / "demo" / "latents.zarr")
+    p.add_argument("--data-dir", type=Path, default=REPO / "demo")
+    p.add_argument("--split", default="val_unseen")
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--limit", type=int, default=0, help="first N episodes (0: all)")
+    args = p.parse_args()
+    for ck in args.checkpoints:
+        t0 = time.perf_counter()
+        try:
+            out = decisions_report(ck, args.store, args.data_dir, args.split, args.batch, args.limit)
+        except InputError as e:
+            print(f"error: {e}", file=sys.stderr)
+            sys.exit(2)
+        print(json.dumps({**out, "seconds": round(time.perf_counter() - t0, 1)}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
