@@ -71,6 +71,7 @@ def demo_world(
     from pipeline.demo import generate_world
     from pipeline.demo.augment import write_augmentation
     from pipeline.demo.preview import write_previews
+
     _check_size(size)
     if aug_paths < 0:  # before the world is written or printed
         raise InputError("--aug-paths", f"expected a positive number of paths per house, got {aug_paths}")

@@ -79,6 +79,9 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--limit", type=int, default=0, help="first N episodes (0: all)")
     args = p.parse_args()
+    if args.batch < 1 or args.limit < 0:
+        print(f"error: --batch expects >= 1 and --limit >= 0, got {args.batch} and {args.limit}", file=sys.stderr)
+        sys.exit(2)
     for ck in args.checkpoints:
         t0 = time.perf_counter()
         try:

@@ -91,6 +91,9 @@ def main() -> None:
     p.add_argument("--backbone", default="tiny", help="whose tokenizer made the store's instruction latents")
     p.add_argument("--limit", type=int, default=0, help="first N episodes (0: all)")
     args = p.parse_args()
+    if args.limit < 0:
+        print(f"error: --limit expects >= 0, got {args.limit}", file=sys.stderr)
+        sys.exit(2)
     t0 = time.perf_counter()
     try:
         out = grounding(args.store, args.data_dir, args.split, args.backbone, args.limit)

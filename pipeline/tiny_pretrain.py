@@ -151,8 +151,9 @@ def info_nce(a: torch.Tensor, b: torch.Tensor, positive: torch.Tensor, temperatu
 def alignment_loss(vlm, view_tokens: torch.Tensor, labels: list[ViewLabels], rng: np.random.Generator,
                    temperature: float) -> torch.Tensor:  # fmt: skip
     """One phrase per view, drawn from its facts; a view matches every phrase of the batch that it shows."""
-    phrases = [lab.facts()[rng.integers(len(lab.facts()))] for lab in labels]
-    positive = torch.tensor([[p in lab.facts() for p in phrases] for lab in labels])  # [n, n], diagonal true
+    facts = [lab.facts() for lab in labels]
+    phrases = [f[rng.integers(len(f))] for f in facts]
+    positive = torch.tensor([[p in f for p in phrases] for f in facts])  # [n, n], diagonal true
     return info_nce(pooled_view_latents(vlm, view_tokens), pooled_phrase_latents(vlm, phrases), positive, temperature)
 
 
@@ -259,6 +260,7 @@ def pretrain_tiny(cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | Path
             echo(f"step {step + 1}/{cfg.steps}  loss {np.mean(losses[-100:]):.3f}{a_txt}  {rate:.0f} samples/s")
     t_train = time.perf_counter() - t1
     model.eval().requires_grad_(False)
+    tail = max(1, min(100, cfg.steps // 4))  # steps the final losses average over
     after = {**caption_scores(describe(vlm, held_px), held), **fact_retrieval(vlm, held_px, held)} if held else None
     summary = {
         "recipe": asdict(cfg),
@@ -267,8 +269,8 @@ def pretrain_tiny(cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | Path
                  "reasoning_texts": len(thoughts), "held_out": f"{len(held)} views of {eval_dir} {cfg.eval_split}"},  # fmt: skip
         "first_loss": losses[0],
         "first_alignment_loss": align[0] if align else None,
-        "final_alignment_loss": float(np.mean(align[-max(1, min(100, cfg.steps // 4)) :])) if align else None,
-        "final_loss": float(np.mean(losses[-max(1, min(100, cfg.steps // 4)) :])),
+        "final_alignment_loss": float(np.mean(align[-tail:])) if align else None,
+        "final_loss": float(np.mean(losses[-tail:])),
         "held_out_before": before,
         "held_out_after": after,
         "seconds": {"render": round(t_data, 1), "train": round(t_train, 1)},
