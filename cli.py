@@ -161,6 +161,12 @@ def train_policy(
     eval_every: Annotated[int | None, typer.Option(help="override: iterations between evaluations")] = None,
     mode: Annotated[str | None, typer.Option(help="override: bc+dagger | bc")] = None,
     bc_warmup: Annotated[int | None, typer.Option(help="override: first iterations with BC only")] = None,
+    sap_warmup: Annotated[
+        int | None, typer.Option(help="override: first iterations of geometry-masked SAP pre-training")
+    ] = None,
+    geometry_dropout: Annotated[
+        float | None, typer.Option(help="override: probability an episode's loss sees no location features")
+    ] = None,
     bc_weight: Annotated[
         float | None, typer.Option(help="override: lambda of lambda * L_BC + L_DAgger (official 0.2)")
     ] = None,
@@ -188,7 +194,7 @@ def train_policy(
     from policy.train_config import TrainConfig
 
     cfg = TrainConfig.from_json(preset, iterations=iterations, batch_size=batch_size, lr=lr, eval_every=eval_every,
-                                mode=mode, bc_warmup=bc_warmup, bc_weight=bc_weight, dagger_feedback=dagger_feedback, official_loss=official_loss or None, blind=blind or None,
+                                mode=mode, bc_warmup=bc_warmup, sap_warmup=sap_warmup, geometry_dropout=geometry_dropout, bc_weight=bc_weight, dagger_feedback=dagger_feedback, official_loss=official_loss or None, blind=blind or None,
                                 aug_path=str(aug) if aug else None, init_from=str(init_from) if init_from else None,
                                 train_fraction=train_fraction, seed=seed,
                                 policy={k: v for k, v in (("ablation", ablation), ("dynamic_fusion", dynamic_fusion or None))

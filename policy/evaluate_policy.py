@@ -25,7 +25,7 @@ from policy.rollout import MAX_STEPS, rollout
 @torch.no_grad()
 def predict(
     model: GASAPolicy, env: NavEnv, episodes: list[Episode], *, batch_size: int = 16, bf16: bool | None = None,
-    max_steps: int = MAX_STEPS,
+    max_steps: int = MAX_STEPS, mask_geometry: bool = False,
 ) -> list[dict]:  # fmt: skip
     """Leaderboard-format trajectories of greedy rollouts, `batch_size` episodes stepping together (`bf16` None =
     where bf16 is native, `pipeline.precision`), in the order of `episodes`.
@@ -33,6 +33,7 @@ def predict(
     Batches are formed scan by scan (a stable sort; R2R files interleave scans), so a batch reads the store
     chunks of one or two scans and the store's LRU cache holds a split's working set of any size. A greedy
     rollout of an episode does not depend on its batch-mates (padding is masked; tests check it).
+    `mask_geometry`: the policy reads no location features (`policy.rollout.rollout`), a diagnostic.
     """
     was_training = model.training
     model.eval()
@@ -40,7 +41,8 @@ def predict(
     out: list[dict | None] = [None] * len(episodes)
     for k in range(0, len(order), batch_size):
         idx = order[k : k + batch_size]
-        res = rollout(model, env, [episodes[i] for i in idx], "argmax", max_steps=max_steps, bf16=bf16)
+        res = rollout(model, env, [episodes[i] for i in idx], "argmax", max_steps=max_steps, bf16=bf16,
+                      mask_geometry=mask_geometry)  # fmt: skip
         for i, traj in zip(idx, res.trajectories(), strict=True):
             out[i] = traj
     model.train(was_training)

@@ -188,8 +188,11 @@ def rollout(
     bf16: bool | None = None,
     with_loss: bool | None = None,
     expl_max_ratio: float = 0.6,
+    mask_geometry: bool = False,
 ) -> RolloutResult:
     """Run one batch of episodes to the end; see the module docstring. `with_loss` defaults to training modes.
+    `mask_geometry` zeroes every location and position feature the policy reads (and logs), as `decisions_loss`
+    does for `TrainConfig.sap_warmup`: a greedy rollout then navigates by the views and the instruction alone.
 
     The whole rollout runs inside ONE autocast region: autocast caches the bf16 copy of every weight for the
     region, so each weight is cast once per rollout (and its gradient copied back once) instead of at every
@@ -201,7 +204,7 @@ def rollout(
     bf16 = bf16_is_fast() if bf16 is None else bf16
     with autocast_context(bf16)():
         return _rollout(model, env, episodes, feedback, max_steps=max_steps, bf16=bf16, with_loss=with_loss,
-                        expl_max_ratio=expl_max_ratio)  # fmt: skip
+                        expl_max_ratio=expl_max_ratio, mask_geometry=mask_geometry)  # fmt: skip
 
 
 class DecisionLog:
@@ -245,8 +248,13 @@ class DecisionLog:
 
 
 def decisions_loss(model: GASAPolicy, env: NavEnv, episodes: list[Episode], log: DecisionLog, bf16: bool,
-                   weights: Tensor | None = None) -> Tensor:  # fmt: skip
+                   weights: Tensor | None = None, mask_geometry: bool | np.ndarray = False) -> Tensor:  # fmt: skip
     """Sum over logged decisions of (weight x) cross-entropy against the expert label, in one batched forward.
+
+    `mask_geometry` zeroes every location and position feature (candidates' and nodes': headings, elevations,
+    distances, hops), so the views, the instruction and the graph's topology are all the decision can read:
+    the geometry-masked single-step action prediction of `TrainConfig.sap_warmup`. A [B] bool array masks the
+    decisions of those episodes only (`TrainConfig.geometry_dropout`).
 
     Same function of the weights as summing the sequential rollout's per-step losses (the trajectory is fixed
     by the log), but one forward/backward over S = all decisions: GEMMs S times taller, one gradient
@@ -294,6 +302,11 @@ def decisions_loss(model: GASAPolicy, env: NavEnv, episodes: list[Episode], log:
             tgt.append(z * k + j)
             src.append(int(slot[s2]) * c + c2)
             w.append(wt)
+    if isinstance(mask_geometry, np.ndarray):
+        masked_slots = np.repeat(mask_geometry.astype(bool), g)  # slots are episode-major, G per episode
+        loc[masked_slots], pos[masked_slots] = 0.0, 0.0
+    elif mask_geometry:
+        loc[:], pos[:] = 0.0, 0.0
     views = torch.zeros(n_dec, c, N_QUERY, d, dtype=dtype)
     rows = np.concatenate([log.cand_rows[s] for s in np.argsort(slot, kind="stable")])
     if len(rows) and not env.blind:
@@ -326,7 +339,7 @@ def _explore(probs: Tensor, action_mask: Tensor, expl_max_ratio: float) -> list[
     return torch.where(explore, pick, probs.argmax(-1)).tolist()
 
 
-def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl_max_ratio) -> RolloutResult:
+def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl_max_ratio, mask_geometry) -> RolloutResult:
     """Collect: step all episodes (the model is called only when it chooses: sample/argmax), logging each
     decision; then, if `with_loss`, recompute the logged decisions' loss in one batched pass."""
     training = feedback != "argmax"
@@ -353,6 +366,8 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
             cs, _ = env.candidates(st.episode.scan, st.viewpoint)
             st.gmap.observe(st.viewpoint, t, [c.viewpoint for c in cs], [c.distance_m for c in cs])
         cands, rows, loc = _observations(env, sts)
+        if mask_geometry:
+            loc = [np.zeros_like(x) for x in loc]
         k = _round_up(max(len(states[i].gmap.nodes) for i in run), NODE_BUCKET)
         # node recipes (for the loss pass) and graph features of this decision
         s0 = len(log)
@@ -363,6 +378,8 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
                 if cand.viewpoint not in gm.visited_step:
                     rec.setdefault(gm.index[cand.viewpoint], []).append((s0 + j, c))
         feats = [_graph_features(st) for st in sts]
+        if mask_geometry:
+            feats = [(sid, np.zeros_like(pos), am) for sid, pos, am in feats]
         labels = [expert_action(st, st.gmap.nodes) for st in sts]
         for j, (i, st) in enumerate(zip(run, sts, strict=True)):
             rec = recipes[i]

@@ -8,6 +8,8 @@ Each iteration (DUET / NavGPT-2 `train` with feedback "sample" and ml_weight 0.2
    teacher rollout still runs, here without gradients, so the RNG stream is the same); mode "bc" uses L_BC only;
 3. step: one backward, grad-norm clip, AdamW.
 The first `bc_warmup` iterations (default 0, as the official run) use step 1's teacher rollout and L_BC only.
+Before them, `sap_warmup` iterations (default 0) of proxy-task pre-training: the same teacher rollout, with its
+loss pass blind to geometry (see `TrainConfig.sap_warmup`).
 With an augmentation file each iteration then repeats 1-3 on augmentation batches (1:1 mixing, as DUET's
 alternating train/aug environments). Every `eval_every` iterations: greedy evaluation of `eval_splits`,
 last/best checkpoints, one line of metrics.jsonl and learning_curve.png.
@@ -123,10 +125,11 @@ def loss_chunks(log: DecisionLog, n_episodes: int, max_slots: int) -> list[tuple
 
 
 def iteration_backward(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episode], list[Episode]], cfg: TrainConfig,
-                       max_slots: int | None = None) -> tuple[float, int]:  # fmt: skip
+                       max_slots: int | None = None, mask_geometry: bool = False) -> tuple[float, int]:  # fmt: skip
     """`iteration_loss(...).backward()` with bounded memory: collect both rollouts, then run the batched loss
     pass over `loss_chunks`, calling backward per chunk (gradients add up to the same sum).
-    Returns the loss value and the number of rollout episodes. `max_slots` None = `loss_chunk_slots` of the width."""
+    Returns the loss value and the number of rollout episodes. `max_slots` None = `loss_chunk_slots` of the width;
+    `mask_geometry`: the loss pass sees no location features (`decisions_loss`)."""
     bc_eps, dagger_eps = batches
     max_slots = loss_chunk_slots(model.cfg.hidden) if max_slots is None else max_slots
     kw = {"max_steps": cfg.max_steps, "bf16": cfg.bf16, "with_loss": False}
@@ -141,8 +144,15 @@ def iteration_backward(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episo
         n = len(bc_eps) + len(dagger_eps)
     total = 0.0
     for eps, log, weight in terms:
+        # geometry dropout: whole episodes, drawn from torch's RNG (checkpointed), and only when enabled, so runs
+        # without it keep their RNG stream
+        masked = mask_geometry
+        if not mask_geometry and cfg.geometry_dropout > 0:
+            masked = (torch.rand(len(eps)) < cfg.geometry_dropout).numpy()
         for lo, hi in loss_chunks(log, len(eps), max_slots):
-            loss = decisions_loss(model, env, eps[lo:hi], log.subset(lo, hi), cfg.bf16) * (weight / len(eps))
+            chunk_mask = masked[lo:hi] if isinstance(masked, np.ndarray) else masked
+            loss = decisions_loss(model, env, eps[lo:hi], log.subset(lo, hi), cfg.bf16, mask_geometry=chunk_mask)
+            loss = loss * (weight / len(eps))
             if loss.requires_grad:
                 loss.backward()
             total += float(loss.detach())
@@ -344,7 +354,9 @@ def train_policy(cfg: TrainConfig, store: Path, data_dir: Path, out: Path, resum
                 ks = [(it - 1) * rollouts + r for r in range(rollouts)]
                 bs = [[pool[i] for i in batch_at(len(pool), cfg.batch_size, k, cfg.seed, stream)] for k in ks]
                 opt.zero_grad(set_to_none=True)
-                last_loss, n = iteration_backward(model, env, (bs[0], bs[-1]), warm if it <= cfg.bc_warmup else cfg)
+                sap = it <= cfg.sap_warmup
+                phase = warm if sap or it <= cfg.sap_warmup + cfg.bc_warmup else cfg
+                last_loss, n = iteration_backward(model, env, (bs[0], bs[-1]), phase, mask_geometry=sap)
                 apply_gradients(model, opt, cfg.grad_clip)
                 trim()  # the iteration's freed activations, once RSS has crept (pipeline/memory.py)
                 episodes += n

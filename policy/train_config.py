@@ -31,6 +31,13 @@ class TrainConfig:
     bc_weight: float = 0.2  # lambda in lambda * L_BC + L_DAgger (official ml_weight 0.2)
     mode: str = "bc+dagger"  # "bc+dagger" | "bc" (teacher forcing only, for the ablation)
     bc_warmup: int = 0  # first iterations trained with BC only before `mode` applies (0 = official: none)
+    # proxy-task pre-training before everything else (0 = official: none): single-step action prediction along
+    # the expert path (DUET's SAP = teacher-forced BC) with every location/position feature zeroed, so the only
+    # way to the expert's node is to match the instruction to the views; see README "Proxy-task pre-training"
+    sap_warmup: int = 0
+    # after it: the probability that an episode's loss pass sees no location features (0 = official: never), so the
+    # policy keeps the view grounding the warm-up taught instead of trading it for the location features
+    geometry_dropout: float = 0.0
     official_loss: bool = False  # True: the loss is only L_DAgger, as the official code (assigns, not adds)
     # DAgger rollout (DUET `--expl_sample`): "sample" = sample from the policy, stop at the goal (official
     # default); "expl_sample" = greedy, a uniformly random action with probability 1 - expl_max_ratio, and the
@@ -61,7 +68,7 @@ class TrainConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise InputError("train config", f"expected a positive int, got {v!r}", field=name)
-        for name in ("eval_limit", "threads", "seed", "bc_warmup"):
+        for name in ("eval_limit", "threads", "seed", "bc_warmup", "sap_warmup"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise InputError("train config", f"expected an int >= 0, got {v!r}", field=name)
@@ -75,12 +82,18 @@ class TrainConfig:
             raise InputError("train config", f"expected one of {', '.join(DAGGER_FEEDBACKS)}, got {self.dagger_feedback!r}", field="dagger_feedback")
         if not isinstance(self.expl_max_ratio, (int, float)) or isinstance(self.expl_max_ratio, bool) or not 0.0 <= self.expl_max_ratio <= 1.0:
             raise InputError("train config", f"expected a number in [0, 1], got {self.expl_max_ratio!r}", field="expl_max_ratio")
+        if not isinstance(self.geometry_dropout, (int, float)) or isinstance(self.geometry_dropout, bool) or not 0.0 <= self.geometry_dropout < 1.0:
+            raise InputError("train config", f"expected a probability in [0, 1), got {self.geometry_dropout!r}", field="geometry_dropout")
         if not 0.0 < self.train_fraction <= 1.0:
             raise InputError("train config", f"expected a fraction in (0, 1], got {self.train_fraction!r}", field="train_fraction")
         if self.best_split not in self.eval_splits:
             raise InputError("train config", f"{self.best_split!r} is not one of eval_splits {list(self.eval_splits)}", field="best_split")
         if self.official_loss and self.mode != "bc+dagger":
             raise InputError("train config", "official_loss=True keeps only the DAgger term; it needs mode 'bc+dagger'", field="official_loss")
+        if self.blind and self.sap_warmup:
+            # measured: with no views and no geometry every ghost node's input is the same, the policy learns one
+            # constant logit and its head's ReLUs die; BC afterwards never moved it (loss 10.1 -> 10.1, SR 5%)
+            raise InputError("train config", "sap_warmup needs view latents: a blind policy with its geometry masked sees no input (it collapses to constant logits); use sap_warmup 0 for the blind control", field="sap_warmup")
         if not isinstance(self.policy, PolicyConfig):
             raise InputError("train config", f"expected a PolicyConfig, got {type(self.policy).__name__}", field="policy")
 

@@ -142,6 +142,21 @@ def _(root, request):
     return _train(root, "bc_weight", "non-negative number, got -0.5", "--bc-weight", "-0.5")
 
 
+@case("train_sap_warmup_blind")
+def _(root, request):
+    return _train(root, "sap_warmup", "needs view latents", "--sap-warmup", "1", "--blind")
+
+
+@case("train_sap_warmup_negative")
+def _(root, request):
+    return _train(root, "sap_warmup", "int >= 0, got -1", "--sap-warmup", "-1")
+
+
+@case("train_geometry_dropout_out_of_range")
+def _(root, request):
+    return _train(root, "geometry_dropout", r"probability in \[0, 1\), got 1.0", "--geometry-dropout", "1")
+
+
 @case("train_fraction_out_of_range")
 def _(root, request):
     return _train(root, "train_fraction", r"fraction in \(0, 1\]", "--train-fraction", "1.5")

@@ -166,6 +166,76 @@ def test_bc_warmup_runs_teacher_rollouts_only_then_the_mode(grid_dir, store, tmp
         TrainConfig(bc_warmup=-1)
 
 
+def test_masked_geometry_loss_reads_no_location_feature(grid_dir, store):
+    """sap_warmup's loss pass: scrambling every location/position feature changes the plain loss, not the masked one."""
+    import numpy as np
+
+    from policy.rollout import decisions_loss
+
+    env = NavEnv(DataDir(grid_dir), LatentStore(store))
+    torch.manual_seed(0)
+    model = GASAPolicy(TINY, env.store.d_model).eval()
+    eps = DataDir(grid_dir).episodes("train")[:2]
+    log = rollout(model, env, eps, "teacher", bf16=False, with_loss=False).log
+    rng = np.random.default_rng(0)
+    scrambled = log.subset(0, len(eps))
+    scrambled.cand_loc = [rng.normal(size=x.shape).astype(np.float32) for x in log.cand_loc]
+    scrambled.pos = [rng.normal(size=x.shape).astype(np.float32) for x in log.pos]
+    with torch.no_grad():
+        plain, plain_scrambled = (decisions_loss(model, env, eps, lg, False) for lg in (log, scrambled))
+        masked, masked_scrambled = (decisions_loss(model, env, eps, lg, False, mask_geometry=True) for lg in (log, scrambled))
+    assert abs(plain.item() - plain_scrambled.item()) > 1e-3
+    assert masked.item() == pytest.approx(masked_scrambled.item(), abs=1e-6)
+    assert abs(masked.item() - plain.item()) > 1e-3
+
+
+def test_geometry_dropout_masks_whole_episodes(grid_dir, store):
+    """A [B] mask zeroes the location features of those episodes only: the batch's loss is the sum of each episode's
+    loss, masked or plain."""
+    import numpy as np
+
+    from policy.rollout import decisions_loss
+
+    env = NavEnv(DataDir(grid_dir), LatentStore(store))
+    torch.manual_seed(0)
+    model = GASAPolicy(TINY, env.store.d_model).eval()
+    eps = DataDir(grid_dir).episodes("train")[:3]
+    log = rollout(model, env, eps, "teacher", bf16=False, with_loss=False).log
+    which = np.array([True, False, True])
+    with torch.no_grad():
+        batch = decisions_loss(model, env, eps, log, False, mask_geometry=which).item()
+        parts = sum(
+            decisions_loss(model, env, eps[i : i + 1], log.subset(i, i + 1), False, mask_geometry=bool(which[i])).item()
+            for i in range(3)
+        )
+        plain = decisions_loss(model, env, eps, log, False).item()
+    assert batch == pytest.approx(parts, rel=1e-5)
+    assert abs(batch - plain) > 1e-3
+    with pytest.raises(InputError, match="geometry_dropout"):
+        TrainConfig(geometry_dropout=1.0)
+
+
+def test_sap_warmup_masks_geometry_then_trains_the_mode(grid_dir, store, tmp_path, monkeypatch):
+    import policy.train as train_mod
+
+    calls: list[tuple[str, bool]] = []
+    real = train_mod.iteration_backward
+
+    def spy(model, env, batches, cfg, max_slots=None, mask_geometry=False):
+        calls.append((cfg.mode, mask_geometry))
+        return real(model, env, batches, cfg, max_slots, mask_geometry)
+
+    monkeypatch.setattr(train_mod, "iteration_backward", spy)
+    cfg = TrainConfig(iterations=4, batch_size=2, eval_every=4, eval_limit=1, sap_warmup=2, bc_warmup=1, policy=TINY)
+    train_policy(cfg, store, grid_dir, tmp_path / "run", progress=False)
+    # 1-2: geometry-masked teacher forcing; 3: bc_warmup (plain BC); 4: the mode
+    assert calls == [("bc", True), ("bc", True), ("bc", False), ("bc+dagger", False)]
+    with pytest.raises(InputError, match="sap_warmup"):
+        TrainConfig(sap_warmup=-1)
+    with pytest.raises(InputError, match="sap_warmup needs view latents"):
+        TrainConfig(sap_warmup=1, blind=True)
+
+
 def test_init_from_starts_from_another_runs_weights(grid_dir, store, tmp_path):
     from policy.checkpoint import read_weights
 
