@@ -13,10 +13,7 @@ Run: .venv/bin/python benchmarks/greedy_decisions.py --store runs/demo/latents.z
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -68,29 +65,7 @@ def decisions_report(checkpoint: Path, store_path: Path, data_dir: Path, split: 
             "hops_per_decision": round(float(hops.mean()), 3)}  # fmt: skip
 
 
-def main() -> None:
-    from pipeline.errors import InputError
-
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("checkpoints", type=Path, nargs="+")
-    p.add_argument("--store", type=Path, default=REPO / "runs" / "demo" / "latents.zarr")
-    p.add_argument("--data-dir", type=Path, default=REPO / "demo")
-    p.add_argument("--split", default="val_unseen")
-    p.add_argument("--batch", type=int, default=64)
-    p.add_argument("--limit", type=int, default=0, help="first N episodes (0: all)")
-    args = p.parse_args()
-    if args.batch < 1 or args.limit < 0:
-        print(f"error: --batch expects >= 1 and --limit >= 0, got {args.batch} and {args.limit}", file=sys.stderr)
-        sys.exit(2)
-    for ck in args.checkpoints:
-        t0 = time.perf_counter()
-        try:
-            out = decisions_report(ck, args.store, args.data_dir, args.split, args.batch, args.limit)
-        except InputError as e:
-            print(f"error: {e}", file=sys.stderr)
-            sys.exit(2)
-        print(json.dumps({**out, "seconds": round(time.perf_counter() - t0, 1)}), flush=True)
-
-
 if __name__ == "__main__":
-    main()
+    from benchmarks.checkpoint_cli import main
+
+    main(__doc__, decisions_report)

@@ -75,7 +75,9 @@ def batch_at(n: int, batch_size: int, k: int, seed: int, stream: int) -> list[in
 
 
 def iteration_loss(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episode], list[Episode]], cfg: TrainConfig) -> tuple[torch.Tensor, int]:
-    """The loss of one iteration and the number of rollout episodes it ran; `batches` = (BC batch, DAgger batch)."""
+    """The loss of one iteration and the number of rollout episodes it ran; `batches` = (BC batch, DAgger batch).
+    The reference objective the tests hold `iteration_backward` to; `sap_warmup` and `geometry_dropout` act in
+    `iteration_backward` (what training runs), not here."""
     bc_eps, dagger_eps = batches
     kw = {"max_steps": cfg.max_steps, "bf16": cfg.bf16}
     if cfg.mode == "bc":
