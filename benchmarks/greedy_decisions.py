@@ -35,19 +35,11 @@ def episode_ends(log, n_episodes: int) -> tuple[np.ndarray, np.ndarray]:
 def decisions_report(checkpoint: Path, store_path: Path, data_dir: Path, split: str, batch: int, limit: int) -> dict:
     import torch
 
-    from pipeline.datadir import DataDir
-    from pipeline.store import LatentStore
-    from policy.checkpoint import load_policy
-    from policy.env import NavEnv
+    from policy.evaluate_policy import open_checkpoint
     from policy.rollout import rollout
 
-    latents = LatentStore(store_path)
-    latents.require_split(split)
-    model, meta = load_policy(checkpoint, latents)
-    model.eval()
-    data = DataDir(data_dir)
-    episodes = sorted(data.episodes(split)[: limit or None], key=lambda e: e.scan)
-    env = NavEnv(data, latents, blind=meta.train.blind)
+    model, meta, _, episodes, env = open_checkpoint(checkpoint, store_path, data_dir, split, limit=limit)
+    episodes = sorted(episodes, key=lambda e: e.scan)
     dec, stop, hops = [], [], []
     with torch.no_grad():
         for k in range(0, len(episodes), batch):

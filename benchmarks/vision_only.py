@@ -19,18 +19,9 @@ sys.path.insert(0, str(REPO))
 
 
 def vision_only_report(checkpoint: Path, store_path: Path, data_dir: Path, split: str, batch: int, limit: int) -> dict:
-    from pipeline.datadir import DataDir
-    from pipeline.store import LatentStore
-    from policy.checkpoint import load_policy
-    from policy.env import NavEnv
-    from policy.evaluate_policy import predict, score_predictions
+    from policy.evaluate_policy import open_checkpoint, predict, score_predictions
 
-    latents = LatentStore(store_path)
-    latents.require_split(split)
-    model, meta = load_policy(checkpoint, latents)
-    data = DataDir(data_dir)
-    episodes = data.episodes(split)[: limit or None]
-    env = NavEnv(data, latents, blind=meta.train.blind)
+    model, meta, data, episodes, env = open_checkpoint(checkpoint, store_path, data_dir, split, limit=limit)
     out: dict = {"checkpoint": str(checkpoint), "split": split, "episodes": len(episodes)}
     for name, masked in (("as_trained", False), ("geometry_masked", True)):
         preds = predict(model, env, episodes, batch_size=batch, bf16=meta.train.bf16, max_steps=meta.train.max_steps,

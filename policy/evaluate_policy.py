@@ -7,6 +7,7 @@ checkpoint's numbers and those of its written predictions file always agree.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 
@@ -14,7 +15,7 @@ from pipeline.annotations import Episode
 from pipeline.datadir import DataDir
 from pipeline.jsonio import atomic_write_json
 from pipeline.store import LatentStore
-from policy.checkpoint import load_policy
+from policy.checkpoint import CheckpointMeta, load_policy
 from policy.env import NavEnv
 from policy.evaluate import Report, score_trajectories
 from policy.model import GASAPolicy
@@ -54,6 +55,27 @@ def score_predictions(split: str, predictions: list[dict], episodes: list[Episod
     return score_trajectories(split, trajectories, episodes, data)
 
 
+class OpenedCheckpoint(NamedTuple):
+    model: GASAPolicy  # in eval mode
+    meta: CheckpointMeta
+    data: DataDir
+    episodes: list[Episode]
+    env: NavEnv
+
+
+def open_checkpoint(checkpoint: str | Path, store: str | Path, data_dir: str | Path, split: str,
+                    blind: bool | None = None, limit: int = 0) -> OpenedCheckpoint:  # fmt: skip
+    """A checkpoint with the store it must fit and the split's episodes, ready for greedy rollouts; every bad input
+    is an InputError. `blind` None = as trained; `limit` > 0 keeps the first `limit` episodes."""
+    latents = LatentStore(store)
+    latents.require_split(split)
+    model, meta = load_policy(checkpoint, latents)
+    data = DataDir(data_dir)
+    episodes = data.episodes(split)[: limit or None]
+    env = NavEnv(data, latents, blind=meta.train.blind if blind is None else blind)
+    return OpenedCheckpoint(model.eval(), meta, data, episodes, env)
+
+
 def evaluate_checkpoint(
     checkpoint: str | Path,
     store: str | Path,
@@ -66,14 +88,7 @@ def evaluate_checkpoint(
 ) -> Report:
     """Greedy rollouts of a checkpoint over `split`; writes `{split}_predictions.json` and `{split}_metrics.json`
     into `out_dir` when given. `blind` None = as trained. `limit` > 0 keeps the first `limit` episodes."""
-    latents = LatentStore(store)
-    latents.require_split(split)
-    model, meta = load_policy(checkpoint, latents)
-    data = DataDir(data_dir)
-    episodes = data.episodes(split)
-    if limit:
-        episodes = episodes[:limit]
-    env = NavEnv(data, latents, blind=meta.train.blind if blind is None else blind)
+    model, meta, data, episodes, env = open_checkpoint(checkpoint, store, data_dir, split, blind, limit)
     preds = predict(model, env, episodes, batch_size=batch_size, bf16=meta.train.bf16, max_steps=meta.train.max_steps)
     report = score_predictions(split, preds, episodes, data)
     if out_dir is not None:

@@ -146,14 +146,13 @@ def iteration_backward(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episo
         n = len(bc_eps) + len(dagger_eps)
     total = 0.0
     for eps, log, weight in terms:
-        # geometry dropout: whole episodes, drawn from torch's RNG (checkpointed), and only when enabled, so runs
-        # without it keep their RNG stream
-        masked = mask_geometry
+        # per episode: no geometry in the loss pass. Geometry dropout draws whole episodes from torch's RNG
+        # (checkpointed), and only when enabled, so runs without it keep their RNG stream
+        masked = np.full(len(eps), mask_geometry)
         if not mask_geometry and cfg.geometry_dropout > 0:
             masked = (torch.rand(len(eps)) < cfg.geometry_dropout).numpy()
         for lo, hi in loss_chunks(log, len(eps), max_slots):
-            chunk_mask = masked[lo:hi] if isinstance(masked, np.ndarray) else masked
-            loss = decisions_loss(model, env, eps[lo:hi], log.subset(lo, hi), cfg.bf16, mask_geometry=chunk_mask)
+            loss = decisions_loss(model, env, eps[lo:hi], log.subset(lo, hi), cfg.bf16, mask_geometry=masked[lo:hi])
             loss = loss * (weight / len(eps))
             if loss.requires_grad:
                 loss.backward()
@@ -356,9 +355,8 @@ def train_policy(cfg: TrainConfig, store: Path, data_dir: Path, out: Path, resum
                 ks = [(it - 1) * rollouts + r for r in range(rollouts)]
                 bs = [[pool[i] for i in batch_at(len(pool), cfg.batch_size, k, cfg.seed, stream)] for k in ks]
                 opt.zero_grad(set_to_none=True)
-                sap = it <= cfg.sap_warmup
-                phase = warm if sap or it <= cfg.sap_warmup + cfg.bc_warmup else cfg
-                last_loss, n = iteration_backward(model, env, (bs[0], bs[-1]), phase, mask_geometry=sap)
+                phase = warm if it <= cfg.sap_warmup + cfg.bc_warmup else cfg
+                last_loss, n = iteration_backward(model, env, (bs[0], bs[-1]), phase, mask_geometry=it <= cfg.sap_warmup)
                 apply_gradients(model, opt, cfg.grad_clip)
                 trim()  # the iteration's freed activations, once RSS has crept (pipeline/memory.py)
                 episodes += n
