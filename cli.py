@@ -167,6 +167,9 @@ def train_policy(
     geometry_dropout: Annotated[
         float | None, typer.Option(help="override: probability an episode's loss sees no location features")
     ] = None,
+    geometry_ensemble: Annotated[
+        bool, typer.Option(help="evaluate by the mean log-probability with and without location features")
+    ] = False,
     bc_weight: Annotated[
         float | None, typer.Option(help="override: lambda of lambda * L_BC + L_DAgger (official 0.2)")
     ] = None,
@@ -194,7 +197,7 @@ def train_policy(
     from policy.train_config import TrainConfig
 
     cfg = TrainConfig.from_json(preset, iterations=iterations, batch_size=batch_size, lr=lr, eval_every=eval_every,
-                                mode=mode, bc_warmup=bc_warmup, sap_warmup=sap_warmup, geometry_dropout=geometry_dropout, bc_weight=bc_weight, dagger_feedback=dagger_feedback, official_loss=official_loss or None, blind=blind or None,
+                                mode=mode, bc_warmup=bc_warmup, sap_warmup=sap_warmup, geometry_dropout=geometry_dropout, geometry_ensemble=geometry_ensemble or None, bc_weight=bc_weight, dagger_feedback=dagger_feedback, official_loss=official_loss or None, blind=blind or None,
                                 aug_path=str(aug) if aug else None, init_from=str(init_from) if init_from else None,
                                 train_fraction=train_fraction, seed=seed,
                                 policy={k: v for k, v in (("ablation", ablation), ("dynamic_fusion", dynamic_fusion or None))
@@ -215,6 +218,11 @@ def evaluate(
     blind: Annotated[
         bool | None, typer.Option("--blind/--no-blind", help="zero view latents (default: as trained)")
     ] = None,
+    geometry_ensemble: Annotated[
+        bool | None,
+        typer.Option("--geometry-ensemble/--no-geometry-ensemble",
+                     help="act on the mean log-probability with and without location features (default: as trained)"),
+    ] = None,
     output: Annotated[
         Path | None, typer.Option(help="metrics JSON to write (with --checkpoint: predictions beside it)")
     ] = None,
@@ -231,12 +239,15 @@ def evaluate(
         raise InputError(
             "--predictions/--checkpoint", "give exactly one of a predictions file or a checkpoint"
         )
+    if geometry_ensemble is not None and checkpoint is None:
+        raise InputError("--geometry-ensemble", "needs --checkpoint (it is a way to roll a policy out)")
     missing: list[str] = []
     if checkpoint is not None:
         from policy.evaluate_policy import evaluate_checkpoint
 
         out_dir = output.parent if output else checkpoint.parent
-        report = evaluate_checkpoint(checkpoint, store, data_dir, split, blind=blind, out_dir=out_dir)
+        report = evaluate_checkpoint(checkpoint, store, data_dir, split, blind=blind, out_dir=out_dir,
+                                     geometry_ensemble=geometry_ensemble)  # fmt: skip
         typer.echo(f"predictions -> {out_dir / f'{split}_predictions.json'}")
     else:
         from policy.predictions import read_predictions

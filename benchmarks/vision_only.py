@@ -4,7 +4,8 @@ For each checkpoint, greedy rollouts over a split twice, as `navgpt2 evaluate` a
 position feature zeroed (`policy.rollout.rollout(mask_geometry=True)`: no headings, elevations, distances or hop
 counts; the graph's topology stays). A policy that follows the instruction's directions and the location
 features and ignores the views drops to chance without them; one that grounds the instruction's words in the
-views keeps part of its SR. README, "Proxy-task pre-training", reads the `sap_warmup` runs with it.
+views keeps part of its SR. A third pass acts on the mean of the two log-probabilities (`geometry_ensemble`),
+the test-time use of a policy trained with `--geometry-dropout`. README, "Proxy-task pre-training", reads the `sap_warmup` runs with it.
 
 Run: .venv/bin/python benchmarks/vision_only.py --store runs/demo/latents.zarr --data-dir demo RUN/best.safetensors
 """
@@ -23,9 +24,10 @@ def vision_only_report(checkpoint: Path, store_path: Path, data_dir: Path, split
 
     model, meta, data, episodes, env = open_checkpoint(checkpoint, store_path, data_dir, split, limit=limit)
     out: dict = {"checkpoint": str(checkpoint), "split": split, "episodes": len(episodes)}
-    for name, masked in (("as_trained", False), ("geometry_masked", True)):
+    for name, masked, ensemble in (("as_trained", False, False), ("geometry_masked", True, False),
+                                   ("geometry_ensemble", False, True)):  # fmt: skip
         preds = predict(model, env, episodes, batch_size=batch, bf16=meta.train.bf16, max_steps=meta.train.max_steps,
-                        mask_geometry=masked)  # fmt: skip
+                        mask_geometry=masked, geometry_ensemble=ensemble)  # fmt: skip
         m = score_predictions(split, preds, episodes, data).metrics
         out[name] = {k: round(m[k], 2) for k in ("SR", "SPL", "TL", "NE")}
     return out

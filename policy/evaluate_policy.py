@@ -26,7 +26,7 @@ from policy.rollout import MAX_STEPS, rollout
 @torch.no_grad()
 def predict(
     model: GASAPolicy, env: NavEnv, episodes: list[Episode], *, batch_size: int = 16, bf16: bool | None = None,
-    max_steps: int = MAX_STEPS, mask_geometry: bool = False,
+    max_steps: int = MAX_STEPS, mask_geometry: bool = False, geometry_ensemble: bool = False,
 ) -> list[dict]:  # fmt: skip
     """Leaderboard-format trajectories of greedy rollouts, `batch_size` episodes stepping together (`bf16` None =
     where bf16 is native, `pipeline.precision`), in the order of `episodes`.
@@ -34,7 +34,8 @@ def predict(
     Batches are formed scan by scan (a stable sort; R2R files interleave scans), so a batch reads the store
     chunks of one or two scans and the store's LRU cache holds a split's working set of any size. A greedy
     rollout of an episode does not depend on its batch-mates (padding is masked; tests check it).
-    `mask_geometry`: the policy reads no location features (`policy.rollout.rollout`), a diagnostic.
+    `mask_geometry`: the policy reads no location features (`policy.rollout.rollout`), a diagnostic;
+    `geometry_ensemble`: it acts on the mean of its log-probabilities with and without them (`rollout`).
     """
     was_training = model.training
     model.eval()
@@ -43,7 +44,7 @@ def predict(
     for k in range(0, len(order), batch_size):
         idx = order[k : k + batch_size]
         res = rollout(model, env, [episodes[i] for i in idx], "argmax", max_steps=max_steps, bf16=bf16,
-                      mask_geometry=mask_geometry)  # fmt: skip
+                      mask_geometry=mask_geometry, geometry_ensemble=geometry_ensemble)  # fmt: skip
         for i, traj in zip(idx, res.trajectories(), strict=True):
             out[i] = traj
     model.train(was_training)
@@ -85,11 +86,15 @@ def evaluate_checkpoint(
     out_dir: str | Path | None = None,
     batch_size: int = 16,
     limit: int = 0,
+    geometry_ensemble: bool | None = None,
 ) -> Report:
     """Greedy rollouts of a checkpoint over `split`; writes `{split}_predictions.json` and `{split}_metrics.json`
-    into `out_dir` when given. `blind` None = as trained. `limit` > 0 keeps the first `limit` episodes."""
+    into `out_dir` when given. `blind` and `geometry_ensemble` None = as trained (`TrainConfig`). `limit` > 0
+    keeps the first `limit` episodes."""
     model, meta, data, episodes, env = open_checkpoint(checkpoint, store, data_dir, split, blind, limit)
-    preds = predict(model, env, episodes, batch_size=batch_size, bf16=meta.train.bf16, max_steps=meta.train.max_steps)
+    ensemble = meta.train.geometry_ensemble if geometry_ensemble is None else geometry_ensemble
+    preds = predict(model, env, episodes, batch_size=batch_size, bf16=meta.train.bf16, max_steps=meta.train.max_steps,
+                    geometry_ensemble=ensemble)  # fmt: skip
     report = score_predictions(split, preds, episodes, data)
     if out_dir is not None:
         out = Path(out_dir)

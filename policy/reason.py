@@ -148,7 +148,8 @@ def run_reason(cfg: ReasonConfig, instr_ids: list[str] | None = None, split: str
         from pipeline.demo.captions import DemoLabeller
 
         labeller = DemoLabeller(cfg.data_dir)
-    res = rollout(model.eval(), env, [ep for _, ep in chosen_eps], "argmax", bf16=meta.train.bf16, max_steps=meta.train.max_steps)
+    res = rollout(model.eval(), env, [ep for _, ep in chosen_eps], "argmax", bf16=meta.train.bf16, max_steps=meta.train.max_steps,
+                  geometry_ensemble=meta.train.geometry_ensemble)  # as `navgpt2 evaluate` rolls it out  # fmt: skip
     steps: list[StepRecord] = []
     seen_step: Counter = Counter()
     for s in range(len(res.log)):

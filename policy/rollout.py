@@ -189,10 +189,14 @@ def rollout(
     with_loss: bool | None = None,
     expl_max_ratio: float = 0.6,
     mask_geometry: bool = False,
+    geometry_ensemble: bool = False,
 ) -> RolloutResult:
     """Run one batch of episodes to the end; see the module docstring. `with_loss` defaults to training modes.
     `mask_geometry` zeroes every location and position feature the policy reads (and logs), as `decisions_loss`
     does for `TrainConfig.sap_warmup`: a greedy rollout then navigates by the views and the instruction alone.
+    `geometry_ensemble` scores every decision twice, as is and with the geometry masked, and acts on the mean of
+    the two log-probabilities: the test-time use of a policy trained with `TrainConfig.geometry_dropout`, which
+    can act either way. It has no loss pass (the log holds the unmasked stream), so it is for evaluation only.
 
     The whole rollout runs inside ONE autocast region: autocast caches the bf16 copy of every weight for the
     region, so each weight is cast once per rollout (and its gradient copied back once) instead of at every
@@ -201,10 +205,13 @@ def rollout(
     """
     if feedback not in FEEDBACKS:
         raise ValueError(f"rollout: feedback must be one of {FEEDBACKS}, got {feedback!r}")
+    if geometry_ensemble and (mask_geometry or (feedback != "argmax" if with_loss is None else with_loss)):
+        raise ValueError("rollout: geometry_ensemble is for greedy evaluation, without mask_geometry or a loss")
     bf16 = bf16_is_fast() if bf16 is None else bf16
     with autocast_context(bf16)():
         return _rollout(model, env, episodes, feedback, max_steps=max_steps, bf16=bf16, with_loss=with_loss,
-                        expl_max_ratio=expl_max_ratio, mask_geometry=mask_geometry)  # fmt: skip
+                        expl_max_ratio=expl_max_ratio, mask_geometry=mask_geometry,
+                        geometry_ensemble=geometry_ensemble)  # fmt: skip
 
 
 class DecisionLog:
@@ -339,7 +346,58 @@ def _explore(probs: Tensor, action_mask: Tensor, expl_max_ratio: float) -> list[
     return torch.where(explore, pick, probs.argmax(-1)).tolist()
 
 
-def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl_max_ratio, mask_geometry) -> RolloutResult:
+@dataclass
+class _NodeStream:
+    """The sequential rollout's node embeddings: [B, K, H] sums and [B, K] counts (see the module docstring)."""
+
+    sums: Tensor
+    counts: np.ndarray
+
+    @classmethod
+    def empty(cls, b: int, h: int) -> _NodeStream:
+        return cls(torch.zeros(b, 0, h), np.zeros((b, 0), dtype=np.float32))
+
+    def score(self, model, env, run, sts, cands, rows, loc, feats, k, mem, cand_nodes, dtype) -> Tensor:
+        """Update the node embeddings with this step's observations and return the logits [len(run), 1 + k]
+        of the running episodes (`cand_nodes`: the step's logged graph node of each candidate)."""
+        b, h = self.sums.shape[0], self.sums.shape[2]
+        with torch.no_grad():
+            pano = _panorama_batch(env, rows, loc, dtype)
+            cand_emb = model.encode_panorama(pano).float()  # [b, C, H]
+            if k > self.sums.shape[1]:
+                self.sums = torch.cat([self.sums, self.sums.new_zeros(b, k - self.sums.shape[1], h)], dim=1)
+                self.counts = np.concatenate([self.counts, np.zeros((b, k - self.counts.shape[1]), np.float32)], axis=1)
+            kk = self.sums.shape[1]
+            n_cand = pano.mask.sum(1, keepdim=True).clamp(min=1).float()  # [b, 1]
+            visited_emb = cand_emb.sum(1) / n_cand  # [b, H]
+            v_rows, g_rows, g_src = [], [], []
+            for j, (i, st) in enumerate(zip(run, sts, strict=True)):
+                gm = st.gmap
+                v_rows.append(i * kk + gm.index[st.viewpoint])
+                self.counts[i, gm.index[st.viewpoint]] = 1.0
+                for c, cand in enumerate(cands[j]):
+                    if cand.viewpoint not in gm.visited_step:
+                        g_rows.append(i * kk + gm.index[cand.viewpoint])
+                        g_src.append(j * pano.mask.shape[1] + c)
+                        self.counts[i, gm.index[cand.viewpoint]] += 1.0
+            flat = self.sums.reshape(b * kk, h).index_copy(0, torch.tensor(v_rows), visited_emb)
+            if g_rows:
+                flat = flat.index_add(0, torch.tensor(g_rows), cand_emb.reshape(-1, h)[torch.tensor(g_src)])
+            self.sums = flat.view(b, kk, h)
+            run_t = torch.tensor(run)
+            node_embeds = self.sums[run_t, :k] / torch.from_numpy(np.maximum(self.counts[run, :k], 1.0))[..., None]
+            graph = _graph_batch(feats, [st.gmap.distances for st in sts], node_embeds, k)
+            local = None
+            if model.cfg.dynamic_fusion:
+                cn = np.zeros(pano.mask.shape, np.int64)
+                for j in range(len(run)):
+                    cn[j, : len(cand_nodes[j])] = cand_nodes[j]
+                local = LocalBatch(cand_emb, pano.mask, torch.from_numpy(cn))
+            return model.score_nodes(graph, mem, local).float()
+
+
+def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl_max_ratio, mask_geometry,
+             geometry_ensemble) -> RolloutResult:  # fmt: skip
     """Collect: step all episodes (the model is called only when it chooses: sample/argmax), logging each
     decision; then, if `with_loss`, recompute the logged decisions' loss in one batched pass."""
     training = feedback != "argmax"
@@ -353,8 +411,10 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
     recipes: list[dict[int, list[tuple[int, int]]]] = [{} for _ in states]  # per episode: node -> [(s', c')]
     with torch.no_grad():
         memory = model.encode_instruction(instruction_batch(env, episodes, dtype)) if uses_model else None
-    sums = torch.zeros(b, 0, h)  # [B, K, H] node embedding sums (sequential inference path)
-    counts = np.zeros((b, 0), dtype=np.float32)  # [B, K]
+    # one stream per way of reading the geometry: each keeps its own node embeddings (the candidates' embeddings
+    # depend on their location features); a geometry ensemble scores with both and averages the log-probabilities
+    views = (False, True) if geometry_ensemble else (mask_geometry,)
+    streams = [_NodeStream.empty(b, h) for _ in views]
     decisions = 0
     mem, mem_rows = memory, list(range(b))
     for t in range(max_steps):
@@ -366,8 +426,8 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
             cs, _ = env.candidates(st.episode.scan, st.viewpoint)
             st.gmap.observe(st.viewpoint, t, [c.viewpoint for c in cs], [c.distance_m for c in cs])
         cands, rows, loc = _observations(env, sts)
-        if mask_geometry:
-            loc = [np.zeros_like(x) for x in loc]
+        stream_loc = [[np.zeros_like(x) for x in loc] if masked else loc for masked in views]
+        loc = stream_loc[0]
         k = _round_up(max(len(states[i].gmap.nodes) for i in run), NODE_BUCKET)
         # node recipes (for the loss pass) and graph features of this decision
         s0 = len(log)
@@ -378,8 +438,8 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
                 if cand.viewpoint not in gm.visited_step:
                     rec.setdefault(gm.index[cand.viewpoint], []).append((s0 + j, c))
         feats = [_graph_features(st) for st in sts]
-        if mask_geometry:
-            feats = [(sid, np.zeros_like(pos), am) for sid, pos, am in feats]
+        stream_feats = [[(sid, np.zeros_like(pos), am) for sid, pos, am in feats] if masked else feats for masked in views]
+        feats = stream_feats[0]
         labels = [expert_action(st, st.gmap.nodes) for st in sts]
         for j, (i, st) in enumerate(zip(run, sts, strict=True)):
             rec = recipes[i]
@@ -396,51 +456,25 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
         decisions += len(run)
         probs = None
         if uses_model:
-            with torch.no_grad():
-                pano = _panorama_batch(env, rows, loc, dtype)
-                cand_emb = model.encode_panorama(pano).float()  # [b, C, H]
-                if k > sums.shape[1]:
-                    sums = torch.cat([sums, sums.new_zeros(b, k - sums.shape[1], h)], dim=1)
-                    counts = np.concatenate([counts, np.zeros((b, k - counts.shape[1]), np.float32)], axis=1)
-                kk = sums.shape[1]
-                n_cand = pano.mask.sum(1, keepdim=True).clamp(min=1).float()  # [b, 1]
-                visited_emb = cand_emb.sum(1) / n_cand  # [b, H]
-                v_rows, g_rows, g_src = [], [], []
-                for j, (i, st) in enumerate(zip(run, sts, strict=True)):
-                    gm = st.gmap
-                    v_rows.append(i * kk + gm.index[st.viewpoint])
-                    counts[i, gm.index[st.viewpoint]] = 1.0
-                    for c, cand in enumerate(cands[j]):
-                        if cand.viewpoint not in gm.visited_step:
-                            g_rows.append(i * kk + gm.index[cand.viewpoint])
-                            g_src.append(j * pano.mask.shape[1] + c)
-                            counts[i, gm.index[cand.viewpoint]] += 1.0
-                flat = sums.reshape(b * kk, h).index_copy(0, torch.tensor(v_rows), visited_emb)
-                if g_rows:
-                    flat = flat.index_add(0, torch.tensor(g_rows), cand_emb.reshape(-1, h)[torch.tensor(g_src)])
-                sums = flat.view(b, kk, h)
-                run_t = torch.tensor(run)
-                node_embeds = sums[run_t, :k] / torch.from_numpy(np.maximum(counts[run, :k], 1.0))[..., None]
-                graph = _graph_batch(feats, [st.gmap.distances for st in sts], node_embeds, k)
+            if mem_rows != run:
                 # the running episodes' instruction memory, re-gathered only when an episode has ended since
                 # the last step (the gather copies every layer's keys/values: 14% of a demo evaluation)
-                if mem_rows != run:
-                    mem, mem_rows = (memory if len(run) == b else memory.select(run_t)), run
-                local = None
-                if model.cfg.dynamic_fusion:
-                    cn = np.zeros(pano.mask.shape, np.int64)
-                    for j in range(len(run)):
-                        cn[j, : len(log.cand_node[s0 + j])] = log.cand_node[s0 + j]
-                    local = LocalBatch(cand_emb, pano.mask, torch.from_numpy(cn))
-                logits = model.score_nodes(graph, mem, local).float()  # [b, 1 + k]
-                probs = logits.softmax(-1)
-                log.inline_ce.extend(F.cross_entropy(logits, torch.tensor(labels), reduction="none").tolist())
+                mem, mem_rows = (memory if len(run) == b else memory.select(torch.tensor(run))), run
+            logps = [stream.score(model, env, run, sts, cands, rows, sl, sf, k, mem, log.cand_node[s0:], dtype)
+                     for stream, sl, sf in zip(streams, stream_loc, stream_feats, strict=True)]  # fmt: skip
+            # a geometry ensemble averages the streams' log-probabilities (a product of experts)
+            logits = logps[0] if len(logps) == 1 else torch.stack([x.log_softmax(-1) for x in logps]).mean(0)
+            probs = logits.softmax(-1)
+            log.inline_ce.extend(F.cross_entropy(logits, torch.tensor(labels), reduction="none").tolist())
         if feedback == "teacher":
             actions = labels
         elif feedback == "sample":
             actions = torch.multinomial(probs, 1).squeeze(1).tolist()
         elif feedback == "expl_sample":
-            actions = _explore(probs, graph.action_mask, expl_max_ratio)
+            allowed = np.zeros(probs.shape, dtype=bool)
+            for j, f in enumerate(feats):
+                allowed[j, : len(f[2])] = f[2]
+            actions = _explore(probs, torch.from_numpy(allowed), expl_max_ratio)
         else:
             actions = probs.argmax(-1).tolist()
         for j, st in enumerate(sts):

@@ -223,7 +223,8 @@ def _evaluate(model: GASAPolicy, env: NavEnv, data: DataDir, cfg: TrainConfig) -
     out = {}
     for split in cfg.eval_splits:
         eps = data.episodes(split)[: cfg.eval_limit or None]
-        preds = predict(model, env, eps, batch_size=cfg.eval_batch_size, bf16=cfg.bf16, max_steps=cfg.max_steps)
+        preds = predict(model, env, eps, batch_size=cfg.eval_batch_size, bf16=cfg.bf16, max_steps=cfg.max_steps,
+                        geometry_ensemble=cfg.geometry_ensemble)  # fmt: skip
         out[split] = score_predictions(split, preds, eps, data).metrics
     return out
 

@@ -38,6 +38,10 @@ class TrainConfig:
     # after it: the probability that an episode's loss pass sees no location features (0 = official: never), so the
     # policy keeps the view grounding the warm-up taught instead of trading it for the location features
     geometry_dropout: float = 0.0
+    # evaluate (and pick best.safetensors, and default `navgpt2 evaluate`) with the geometry ensemble: each greedy
+    # decision acts on the mean log-probability of the policy with and without its location features
+    # (`policy.rollout.rollout`); for a policy trained with geometry_dropout, which can act either way
+    geometry_ensemble: bool = False
     official_loss: bool = False  # True: the loss is only L_DAgger, as the official code (assigns, not adds)
     # DAgger rollout (DUET `--expl_sample`): "sample" = sample from the policy, stop at the goal (official
     # default); "expl_sample" = greedy, a uniformly random action with probability 1 - expl_max_ratio, and the
@@ -72,6 +76,9 @@ class TrainConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise InputError("train config", f"expected an int >= 0, got {v!r}", field=name)
+        for name in ("official_loss", "geometry_ensemble", "blind", "bf16"):
+            if not isinstance(getattr(self, name), bool):
+                raise InputError("train config", f"expected true or false, got {getattr(self, name)!r}", field=name)
         for name in ("lr", "weight_decay", "grad_clip", "bc_weight"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0 or (name in ("lr", "grad_clip") and v == 0):

@@ -322,6 +322,13 @@ def _(root, bb):
     return _evaluate(root, data, "preds.json", "invalid JSON", preds=p)
 
 
+@case("pred_geometry_ensemble")
+def _(root, bb):
+    c = _evaluate(root, _line(root), "--geometry-ensemble", "needs --checkpoint")
+    c.args.append("--geometry-ensemble")
+    return c
+
+
 @case("pred_file_missing")
 def _(root, bb):
     return _evaluate(root, _line(root), "nothere.json", "not found", preds=root / "nothere.json")

@@ -208,6 +208,13 @@ def _(root, request):
     return _train(root, "zero.json", "field 'iterations'.*positive int", preset=preset)
 
 
+@case("preset_not_a_bool")
+def _(root, request):
+    preset = root / "ensemble.json"
+    preset.write_text(json.dumps({**TINY, "geometry_ensemble": "yes"}))
+    return _train(root, "ensemble.json", "field 'geometry_ensemble'.*true or false, got 'yes'", preset=preset)
+
+
 @case("preset_bad_policy")
 def _(root, request):
     preset = root / "heads.json"

@@ -155,6 +155,33 @@ def test_expl_sample_is_greedy_or_uniform_and_ends_on_the_predicted_stop(world):
     assert all(res.states[e].viewpoint == last[e][0] for e in wrong_stops)
 
 
+def test_geometry_ensemble_acts_on_the_mean_log_probability_of_both_streams(world, monkeypatch):
+    """At the first decision every stream sees the same state: the ensemble scores it exactly as the plain and the
+    geometry-masked rollouts do, and acts on the renormalised mean of the two log-probabilities."""
+    data, store, model = world
+    eps = data.episodes("val_unseen")
+    env = NavEnv(data, store)
+    calls: list[torch.Tensor] = []
+    real = model.score_nodes
+    monkeypatch.setattr(model, "score_nodes", lambda *a: calls.append(real(*a).float()) or calls[-1])
+    firsts = []
+    for m, e in ((False, False), (True, False), (False, True)):
+        calls.clear()
+        res = rollout(model, env, eps, "argmax", mask_geometry=m, geometry_ensemble=e)
+        firsts.append(calls[: 1 + e])
+    (plain,), (masked,), (both_plain, both_masked) = firsts
+    assert not torch.allclose(plain, masked, atol=1e-3)  # the geometry matters
+    torch.testing.assert_close(both_plain, plain)
+    torch.testing.assert_close(both_masked, masked)
+    b = len(eps)
+    mean = (plain.log_softmax(-1) + masked.log_softmax(-1)) / 2
+    ce = torch.nn.functional.cross_entropy(mean, torch.tensor(res.log.labels[:b]), reduction="none")
+    np.testing.assert_allclose(res.log.inline_ce[:b], ce.numpy(), rtol=1e-5)
+    assert res.log.cand_loc[0].any()  # the log keeps the unmasked stream
+    with pytest.raises(ValueError, match="greedy evaluation"):
+        rollout(model, env, eps, "sample", geometry_ensemble=True)
+
+
 @pytest.mark.parametrize("fusion", [False, True])
 def test_batched_loss_pass_equals_the_sequential_decisions(world, fusion):
     """The loss recomputed in one batched pass from the log = the per-step losses of the sequential forward,

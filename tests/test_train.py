@@ -236,6 +236,24 @@ def test_sap_warmup_masks_geometry_then_trains_the_mode(grid_dir, store, tmp_pat
         TrainConfig(sap_warmup=1, blind=True)
 
 
+def test_geometry_ensemble_picks_the_checkpoint_and_is_the_evaluation_default(grid_dir, store, tmp_path):
+    """A run with geometry_ensemble evaluates with it during training, and `navgpt2 evaluate` rolls its checkpoint
+    out the same way unless told otherwise: the metrics logged at the last iteration are what evaluate gives."""
+    from policy.evaluate_policy import evaluate_checkpoint
+
+    cfg = TrainConfig(iterations=3, batch_size=4, eval_every=3, mode="bc", geometry_dropout=0.5,
+                      geometry_ensemble=True, eval_splits=("val_unseen",), policy=TINY)  # fmt: skip
+    train_policy(cfg, store, grid_dir, tmp_path / "run", progress=False)
+    logged = json.loads((tmp_path / "run" / "metrics.jsonl").read_text().splitlines()[-1])["splits"]["val_unseen"]
+    ck = tmp_path / "run" / "last.safetensors"
+    as_trained = evaluate_checkpoint(ck, store, grid_dir, "val_unseen", batch_size=cfg.eval_batch_size).metrics
+    forced = evaluate_checkpoint(ck, store, grid_dir, "val_unseen", batch_size=cfg.eval_batch_size,
+                                 geometry_ensemble=True).metrics  # fmt: skip
+    assert as_trained == pytest.approx(logged) and forced == as_trained
+    plain = evaluate_checkpoint(ck, store, grid_dir, "val_unseen", geometry_ensemble=False)
+    assert plain.episodes == len(DataDir(grid_dir).episodes("val_unseen"))
+
+
 def test_init_from_starts_from_another_runs_weights(grid_dir, store, tmp_path):
     from policy.checkpoint import read_weights
 
