@@ -18,7 +18,8 @@ move, which only changes their unused trajectories.
 
 Node embeddings live in one tensor per batch, [B, K, H] sums and [B, K] counts, updated out of place with one
 `index_copy` (visited nodes: mean of their candidate views) and one `index_add` (ghost nodes: running mean of
-every observation) per step, so autograd sees a handful of ops per step instead of per node.
+every observation) per step, so autograd sees a handful of ops per step instead of per node. A geometry ensemble
+(`rollout(geometry_ensemble=True)`) keeps two such streams, one fed the location features and one without.
 """
 
 from __future__ import annotations
@@ -413,8 +414,8 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
         memory = model.encode_instruction(instruction_batch(env, episodes, dtype)) if uses_model else None
     # one stream per way of reading the geometry: each keeps its own node embeddings (the candidates' embeddings
     # depend on their location features); a geometry ensemble scores with both and averages the log-probabilities
-    views = (False, True) if geometry_ensemble else (mask_geometry,)
-    streams = [_NodeStream.empty(b, h) for _ in views]
+    masks = (False, True) if geometry_ensemble else (mask_geometry,)  # per stream: is its geometry masked
+    streams = [_NodeStream.empty(b, h) for _ in masks]
     decisions = 0
     mem, mem_rows = memory, list(range(b))
     for t in range(max_steps):
@@ -426,7 +427,7 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
             cs, _ = env.candidates(st.episode.scan, st.viewpoint)
             st.gmap.observe(st.viewpoint, t, [c.viewpoint for c in cs], [c.distance_m for c in cs])
         cands, rows, loc = _observations(env, sts)
-        stream_loc = [[np.zeros_like(x) for x in loc] if masked else loc for masked in views]
+        stream_loc = [[np.zeros_like(x) for x in loc] if masked else loc for masked in masks]
         loc = stream_loc[0]
         k = _round_up(max(len(states[i].gmap.nodes) for i in run), NODE_BUCKET)
         # node recipes (for the loss pass) and graph features of this decision
@@ -438,7 +439,7 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
                 if cand.viewpoint not in gm.visited_step:
                     rec.setdefault(gm.index[cand.viewpoint], []).append((s0 + j, c))
         feats = [_graph_features(st) for st in sts]
-        stream_feats = [[(sid, np.zeros_like(pos), am) for sid, pos, am in feats] if masked else feats for masked in views]
+        stream_feats = [[(sid, np.zeros_like(pos), am) for sid, pos, am in feats] if masked else feats for masked in masks]
         feats = stream_feats[0]
         labels = [expert_action(st, st.gmap.nodes) for st in sts]
         for j, (i, st) in enumerate(zip(run, sts, strict=True)):
