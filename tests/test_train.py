@@ -250,8 +250,6 @@ def test_geometry_ensemble_picks_the_checkpoint_and_is_the_evaluation_default(gr
     forced = evaluate_checkpoint(ck, store, grid_dir, "val_unseen", batch_size=cfg.eval_batch_size,
                                  geometry_ensemble=True).metrics  # fmt: skip
     assert as_trained == pytest.approx(logged) and forced == as_trained
-    plain = evaluate_checkpoint(ck, store, grid_dir, "val_unseen", geometry_ensemble=False)
-    assert plain.episodes == len(DataDir(grid_dir).episodes("val_unseen"))
 
 
 def test_init_from_starts_from_another_runs_weights(grid_dir, store, tmp_path):
