@@ -358,9 +358,10 @@ class _NodeStream:
     def empty(cls, b: int, h: int) -> _NodeStream:
         return cls(torch.zeros(b, 0, h), np.zeros((b, 0), dtype=np.float32))
 
-    def score(self, model, env, run, sts, cands, rows, loc, feats, k, mem, cand_nodes, dtype) -> Tensor:
+    def score(self, model, env, run, sts, cands, rows, loc, feats, k, mem, cand_nodes, dtype) -> tuple[Tensor, Tensor]:
         """Update the node embeddings with this step's observations and return the logits [len(run), 1 + k]
-        of the running episodes (`cand_nodes`: the step's logged graph node of each candidate)."""
+        of the running episodes and their action mask (`cand_nodes`: the step's logged graph node of each
+        candidate)."""
         b, h = self.sums.shape[0], self.sums.shape[2]
         with torch.no_grad():
             pano = _panorama_batch(env, rows, loc, dtype)
@@ -394,7 +395,7 @@ class _NodeStream:
                 for j in range(len(run)):
                     cn[j, : len(cand_nodes[j])] = cand_nodes[j]
                 local = LocalBatch(cand_emb, pano.mask, torch.from_numpy(cn))
-            return model.score_nodes(graph, mem, local).float()
+            return model.score_nodes(graph, mem, local).float(), graph.action_mask
 
 
 def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl_max_ratio, mask_geometry,
@@ -461,10 +462,12 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
                 # the running episodes' instruction memory, re-gathered only when an episode has ended since
                 # the last step (the gather copies every layer's keys/values: 14% of a demo evaluation)
                 mem, mem_rows = (memory if len(run) == b else memory.select(torch.tensor(run))), run
-            logps = [stream.score(model, env, run, sts, cands, rows, sl, sf, k, mem, log.cand_node[s0:], dtype)
-                     for stream, sl, sf in zip(streams, stream_loc, stream_feats, strict=True)]  # fmt: skip
+            scored = [stream.score(model, env, run, sts, cands, rows, sl, sf, k, mem, log.cand_node[s0:], dtype)
+                      for stream, sl, sf in zip(streams, stream_loc, stream_feats, strict=True)]  # fmt: skip
+            stream_logits, action_mask = [lg for lg, _ in scored], scored[0][1]  # the streams share the mask
             # a geometry ensemble averages the streams' log-probabilities (a product of experts)
-            logits = logps[0] if len(logps) == 1 else torch.stack([x.log_softmax(-1) for x in logps]).mean(0)
+            logits = (stream_logits[0] if len(stream_logits) == 1
+                      else torch.stack([x.log_softmax(-1) for x in stream_logits]).mean(0))  # fmt: skip
             probs = logits.softmax(-1)
             log.inline_ce.extend(F.cross_entropy(logits, torch.tensor(labels), reduction="none").tolist())
         if feedback == "teacher":
@@ -472,10 +475,7 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
         elif feedback == "sample":
             actions = torch.multinomial(probs, 1).squeeze(1).tolist()
         elif feedback == "expl_sample":
-            allowed = np.zeros(probs.shape, dtype=bool)
-            for j, f in enumerate(feats):
-                allowed[j, : len(f[2])] = f[2]
-            actions = _explore(probs, torch.from_numpy(allowed), expl_max_ratio)
+            actions = _explore(probs, action_mask, expl_max_ratio)
         else:
             actions = probs.argmax(-1).tolist()
         for j, st in enumerate(sts):
