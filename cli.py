@@ -158,6 +158,11 @@ def train_policy(
     iterations: Annotated[int | None, typer.Option(help="override: optimizer iterations")] = None,
     batch_size: Annotated[int | None, typer.Option(help="override: episodes per rollout")] = None,
     lr: Annotated[float | None, typer.Option(help="override: AdamW learning rate")] = None,
+    lr_schedule: Annotated[
+        str | None, typer.Option(help="override: constant (official) | cosine (decay to --lr-final)")
+    ] = None,
+    lr_decay_start: Annotated[int | None, typer.Option(help="override: iteration the cosine decay starts at")] = None,
+    lr_final: Annotated[float | None, typer.Option(help="override: learning rate at the last iteration (cosine)")] = None,
     eval_every: Annotated[int | None, typer.Option(help="override: iterations between evaluations")] = None,
     mode: Annotated[str | None, typer.Option(help="override: bc+dagger | bc")] = None,
     bc_warmup: Annotated[int | None, typer.Option(help="override: first iterations with BC only")] = None,
@@ -197,6 +202,7 @@ def train_policy(
     from policy.train_config import TrainConfig
 
     cfg = TrainConfig.from_json(preset, iterations=iterations, batch_size=batch_size, lr=lr, eval_every=eval_every,
+                                lr_schedule=lr_schedule, lr_decay_start=lr_decay_start, lr_final=lr_final,
                                 mode=mode, bc_warmup=bc_warmup, sap_warmup=sap_warmup, geometry_dropout=geometry_dropout, geometry_ensemble=geometry_ensemble or None, bc_weight=bc_weight, dagger_feedback=dagger_feedback, official_loss=official_loss or None, blind=blind or None,
                                 aug_path=str(aug) if aug else None, init_from=str(init_from) if init_from else None,
                                 train_fraction=train_fraction, seed=seed,

@@ -6,7 +6,7 @@ Each iteration (DUET / NavGPT-2 `train` with feedback "sample" and ml_weight 0.2
 2. loss = bc_weight * L_BC + L_DAgger, each the cross-entropy summed over steps divided by the batch size;
    `official_loss` keeps only L_DAgger, as the official code (it assigns the loss instead of adding; its
    teacher rollout still runs, here without gradients, so the RNG stream is the same); mode "bc" uses L_BC only;
-3. step: one backward, grad-norm clip, AdamW.
+3. step: one backward, grad-norm clip, AdamW at the learning rate `TrainConfig.lr_at` gives the iteration.
 The first `bc_warmup` iterations (default 0, as the official run) use step 1's teacher rollout and L_BC only.
 Before them, `sap_warmup` iterations (default 0) of proxy-task pre-training: the same teacher rollout, with its
 loss pass blind to geometry (see `TrainConfig.sap_warmup`).
@@ -356,6 +356,8 @@ def train_policy(cfg: TrainConfig, store: Path, data_dir: Path, out: Path, resum
                 ks = [(it - 1) * rollouts + r for r in range(rollouts)]
                 bs = [[pool[i] for i in batch_at(len(pool), cfg.batch_size, k, cfg.seed, stream)] for k in ks]
                 opt.zero_grad(set_to_none=True)
+                for group in opt.param_groups:
+                    group["lr"] = cfg.lr_at(it)
                 phase = warm if it <= cfg.sap_warmup + cfg.bc_warmup else cfg
                 last_loss, n = iteration_backward(model, env, (bs[0], bs[-1]), phase, mask_geometry=it <= cfg.sap_warmup)
                 apply_gradients(model, opt, cfg.grad_clip)

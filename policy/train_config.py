@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ from pipeline.precision import bf16_is_fast
 from policy.model import PolicyConfig
 
 MODES = ("bc+dagger", "bc")
+LR_SCHEDULES = ("constant", "cosine")
 DAGGER_FEEDBACKS = ("sample", "expl_sample")
 
 
@@ -26,6 +28,12 @@ class TrainConfig:
     iterations: int = 200_000  # optimizer iterations (official: 200k)
     batch_size: int = 2  # episodes per rollout (official: 2)
     lr: float = 1e-5  # AdamW learning rate (official: 1e-5)
+    # "constant" (official) or "cosine": `lr` up to iteration `lr_decay_start`, then half a cosine down to
+    # `lr_final` at the last iteration, one run in place of a chain of `init_from` runs at falling learning rates
+    # (each of which restarts AdamW's moments); see `lr_at`
+    lr_schedule: str = "constant"
+    lr_decay_start: int = 0
+    lr_final: float = 0.0
     weight_decay: float = 0.01  # AdamW weight decay (official: 0.01)
     grad_clip: float = 40.0  # max global grad norm (official: 40)
     bc_weight: float = 0.2  # lambda in lambda * L_BC + L_DAgger (official ml_weight 0.2)
@@ -72,17 +80,24 @@ class TrainConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise InputError("train config", f"expected a positive int, got {v!r}", field=name)
-        for name in ("eval_limit", "threads", "seed", "bc_warmup", "sap_warmup"):
+        for name in ("eval_limit", "threads", "seed", "bc_warmup", "sap_warmup", "lr_decay_start"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise InputError("train config", f"expected an int >= 0, got {v!r}", field=name)
         for name in ("official_loss", "geometry_ensemble", "blind", "bf16"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError("train config", f"expected true or false, got {getattr(self, name)!r}", field=name)
-        for name in ("lr", "weight_decay", "grad_clip", "bc_weight"):
+        for name in ("lr", "weight_decay", "grad_clip", "bc_weight", "lr_final"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0 or (name in ("lr", "grad_clip") and v == 0):
                 raise InputError("train config", f"expected a {'positive' if name in ('lr', 'grad_clip') else 'non-negative'} number, got {v!r}", field=name)
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise InputError("train config", f"expected one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}", field="lr_schedule")
+        if self.lr_schedule == "cosine":
+            if self.lr_final > self.lr:
+                raise InputError("train config", f"expected at most lr ({self.lr:g}) for a decaying schedule, got {self.lr_final!r}", field="lr_final")
+            if self.lr_decay_start >= self.iterations:
+                raise InputError("train config", f"expected fewer than iterations ({self.iterations}) so the cosine has iterations to decay over, got {self.lr_decay_start!r}", field="lr_decay_start")
         if self.mode not in MODES:
             raise InputError("train config", f"expected one of {', '.join(MODES)}, got {self.mode!r}", field="mode")
         if self.dagger_feedback not in DAGGER_FEEDBACKS:
@@ -103,6 +118,18 @@ class TrainConfig:
             raise InputError("train config", "sap_warmup needs view latents: a blind policy with its geometry masked sees no input (it collapses to constant logits); use sap_warmup 0 for the blind control", field="sap_warmup")
         if not isinstance(self.policy, PolicyConfig):
             raise InputError("train config", f"expected a PolicyConfig, got {type(self.policy).__name__}", field="policy")
+
+    def lr_at(self, iteration: int) -> float:
+        """Learning rate of 1-based `iteration` under `lr_schedule` (pure: resume needs no scheduler state).
+
+        Cosine annealing (Loshchilov & Hutter, SGDR, without restarts), held at `lr` until `lr_decay_start`:
+        lr_final + (lr - lr_final) * (1 + cos(pi * t)) / 2, t = (iteration - lr_decay_start) / (iterations -
+        lr_decay_start), so the last iteration runs at exactly `lr_final`.
+        """
+        if self.lr_schedule == "constant" or iteration <= self.lr_decay_start:
+            return self.lr
+        t = min(1.0, (iteration - self.lr_decay_start) / (self.iterations - self.lr_decay_start))
+        return self.lr_final + (self.lr - self.lr_final) * 0.5 * (1.0 + math.cos(math.pi * t))
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -152,6 +152,16 @@ def _(root, request):
     return _train(root, "sap_warmup", "int >= 0, got -1", "--sap-warmup", "-1")
 
 
+@case("train_lr_schedule_unknown")
+def _(root, request):
+    return _train(root, "lr_schedule", "constant, cosine, got 'linear'", "--lr-schedule", "linear")
+
+
+@case("train_lr_final_above_lr")
+def _(root, request):
+    return _train(root, "lr_final", "at most lr", "--lr-schedule", "cosine", "--lr-final", "1")
+
+
 @case("train_geometry_dropout_out_of_range")
 def _(root, request):
     return _train(root, "geometry_dropout", r"probability in \[0, 1\), got 1.0", "--geometry-dropout", "1")

@@ -42,6 +42,30 @@ def test_resume_is_bit_identical(grid_dir, store, tmp_path):
         train_policy(_cfg(6).replace(lr=0.1), store, grid_dir, tmp_path / "b", resume=True, progress=False)
 
 
+def test_resume_of_a_killed_cosine_run_is_bit_identical(grid_dir, store, tmp_path, monkeypatch):
+    """The learning rate is a pure function of the iteration, so a resumed run anneals exactly as an unbroken one."""
+    import policy.train as train_mod
+
+    cfg = _cfg(4).replace(lr_schedule="cosine", lr_decay_start=1, lr_final=1e-4)
+    train_policy(cfg, store, grid_dir, tmp_path / "a", progress=False)
+    real, calls = train_mod.apply_gradients, []
+
+    def killed_after_the_checkpoint(model, opt, clip):
+        calls.append(1)
+        if len(calls) == 3:  # iteration 3, after iteration 2's checkpoint
+            raise KeyboardInterrupt
+        real(model, opt, clip)
+
+    monkeypatch.setattr(train_mod, "apply_gradients", killed_after_the_checkpoint)
+    with pytest.raises(KeyboardInterrupt):
+        train_policy(cfg, store, grid_dir, tmp_path / "b", progress=False)
+    monkeypatch.setattr(train_mod, "apply_gradients", real)
+    train_policy(cfg, store, grid_dir, tmp_path / "b", resume=True, progress=False)
+    a, b = load_file(tmp_path / "a" / "last.safetensors"), load_file(tmp_path / "b" / "last.safetensors")
+    assert all((a[k] == b[k]).all() for k in a)
+    assert (tmp_path / "a" / "metrics.jsonl").read_text() == (tmp_path / "b" / "metrics.jsonl").read_text()
+
+
 def test_checkpoint_refuses_another_store(grid_dir, store, tmp_path):
     train_policy(_cfg(2), store, grid_dir, tmp_path / "run", progress=False)
     ckpt = tmp_path / "run" / "best.safetensors"

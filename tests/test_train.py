@@ -166,6 +166,31 @@ def test_bc_warmup_runs_teacher_rollouts_only_then_the_mode(grid_dir, store, tmp
         TrainConfig(bc_warmup=-1)
 
 
+def test_cosine_lr_schedule_holds_then_anneals_to_lr_final(grid_dir, store, tmp_path, monkeypatch):
+    import policy.train as train_mod
+
+    cfg = TrainConfig(iterations=5, lr=1e-3, lr_schedule="cosine", lr_decay_start=1, lr_final=1e-4)
+    # held at lr through lr_decay_start, then 1e-4 + 9e-4 * (1 + cos(pi * t)) / 2 for t = 1/4, 2/4, 3/4, 1
+    want = [1e-3, 1e-4 + 9e-4 * (1 + 0.5**0.5) / 2, 5.5e-4, 1e-4 + 9e-4 * (1 - 0.5**0.5) / 2, 1e-4]
+    assert [cfg.lr_at(i) for i in range(1, 6)] == pytest.approx(want, rel=1e-12)
+    assert TrainConfig(lr=2e-3).lr_at(7) == 2e-3  # the official schedule: constant
+    for bad, field in (({"lr_schedule": "step"}, "lr_schedule"), ({"lr_final": 2e-3}, "lr_final"),
+                       ({"lr_decay_start": 5}, "lr_decay_start"), ({"lr_final": -1.0}, "lr_final")):  # fmt: skip
+        with pytest.raises(InputError, match=field):
+            cfg.replace(**bad)
+    seen: list[float] = []
+    real = train_mod.apply_gradients
+
+    def spy(model, opt, clip):
+        seen.append(opt.param_groups[0]["lr"])
+        real(model, opt, clip)
+
+    monkeypatch.setattr(train_mod, "apply_gradients", spy)
+    run = cfg.replace(batch_size=2, eval_every=5, eval_limit=1, mode="bc", policy=TINY)
+    train_policy(run, store, grid_dir, tmp_path / "run", progress=False)
+    assert seen == pytest.approx(want, rel=1e-12)
+
+
 def test_masked_geometry_loss_reads_no_location_feature(grid_dir, store):
     """sap_warmup's loss pass: scrambling every location/position feature changes the plain loss, not the masked one."""
     import numpy as np
