@@ -272,6 +272,9 @@ def _resume(run_dir: Path, cfg: TrainConfig, latents: LatentStore, model: GASAPo
     if meta.train.replace(iterations=cfg.iterations) != cfg:
         diff = sorted(k for k, v in cfg.to_dict().items() if meta.train.to_dict()[k] != v and k != "iterations")
         raise InputError(run_dir / LAST, f"was trained with other settings ({', '.join(diff)}); resume with the same config (only iterations may grow)", field="train_config")
+    if cfg.lr_schedule == "cosine" and meta.train.iterations != cfg.iterations:
+        # the cosine's horizon is the run's length: a longer run would jump back up to a rate already annealed past
+        raise InputError(run_dir / LAST, f"anneals its learning rate over {meta.train.iterations} iterations; resume it with the same iterations, or start a new run with init_from", field="iterations")
     state = load_training_state(run_dir)
     it = state["iteration"]
     if "model" not in state and it != meta.iteration:  # a training state written before it carried the weights

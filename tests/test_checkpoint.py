@@ -60,6 +60,8 @@ def test_resume_of_a_killed_cosine_run_is_bit_identical(grid_dir, store, tmp_pat
     with pytest.raises(KeyboardInterrupt):
         train_policy(cfg, store, grid_dir, tmp_path / "b", progress=False)
     monkeypatch.setattr(train_mod, "apply_gradients", real)
+    with pytest.raises(InputError, match="anneals its learning rate over 4 iterations"):
+        train_policy(cfg.replace(iterations=6), store, grid_dir, tmp_path / "b", resume=True, progress=False)
     train_policy(cfg, store, grid_dir, tmp_path / "b", resume=True, progress=False)
     a, b = load_file(tmp_path / "a" / "last.safetensors"), load_file(tmp_path / "b" / "last.safetensors")
     assert all((a[k] == b[k]).all() for k in a)
