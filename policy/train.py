@@ -353,14 +353,14 @@ def train_policy(cfg: TrainConfig, store: Path, data_dir: Path, out: Path, resum
     with bar:
         for it in range(start + 1, cfg.iterations + 1):
             t0 = time.perf_counter()
+            for group in opt.param_groups:  # one rate per iteration, for the train and the augmentation step alike
+                group["lr"] = cfg.lr_at(it)
             for stream, pool in ((0, train_eps), (1, aug_eps)):
                 if not pool:
                     continue
                 ks = [(it - 1) * rollouts + r for r in range(rollouts)]
                 bs = [[pool[i] for i in batch_at(len(pool), cfg.batch_size, k, cfg.seed, stream)] for k in ks]
                 opt.zero_grad(set_to_none=True)
-                for group in opt.param_groups:
-                    group["lr"] = cfg.lr_at(it)
                 phase = warm if it <= cfg.sap_warmup + cfg.bc_warmup else cfg
                 last_loss, n = iteration_backward(model, env, (bs[0], bs[-1]), phase, mask_geometry=it <= cfg.sap_warmup)
                 apply_gradients(model, opt, cfg.grad_clip)
