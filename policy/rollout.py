@@ -7,6 +7,7 @@ of `encode_panorama` + `score_nodes` over every episode still running. The feedb
 - "sample": sample from the policy (DAgger: the expert label is still the loss target);
 - "expl_sample": DUET's exploration DAgger: greedy, but a uniformly random allowed action (STOP included) with
   probability 1 - `expl_max_ratio`;
+  both take the expert's action instead with probability `expert_mix` (DAgger's beta, Ross et al. 2011);
 - "argmax": greedy evaluation.
 
 "teacher" and "sample" rollouts end when the agent stands at the goal (DUET: `a_t_stop` is "at the goal", not
@@ -189,6 +190,7 @@ def rollout(
     bf16: bool | None = None,
     with_loss: bool | None = None,
     expl_max_ratio: float = 0.6,
+    expert_mix: float = 0.0,
     mask_geometry: bool = False,
     geometry_ensemble: bool = False,
 ) -> RolloutResult:
@@ -211,7 +213,7 @@ def rollout(
     bf16 = bf16_is_fast() if bf16 is None else bf16
     with autocast_context(bf16)():
         return _rollout(model, env, episodes, feedback, max_steps=max_steps, bf16=bf16, with_loss=with_loss,
-                        expl_max_ratio=expl_max_ratio, mask_geometry=mask_geometry,
+                        expl_max_ratio=expl_max_ratio, expert_mix=expert_mix, mask_geometry=mask_geometry,
                         geometry_ensemble=geometry_ensemble)  # fmt: skip
 
 
@@ -398,7 +400,7 @@ class _NodeStream:
             return model.score_nodes(graph, mem, local).float(), graph.action_mask
 
 
-def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl_max_ratio, mask_geometry,
+def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl_max_ratio, expert_mix, mask_geometry,
              geometry_ensemble) -> RolloutResult:  # fmt: skip
     """Collect: step all episodes (the model is called only when it chooses: sample/argmax), logging each
     decision; then, if `with_loss`, recompute the logged decisions' loss in one batched pass."""
@@ -478,6 +480,10 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
             actions = _explore(probs, action_mask, expl_max_ratio)
         else:
             actions = probs.argmax(-1).tolist()
+        if expert_mix > 0 and feedback in ("sample", "expl_sample"):
+            # drawn only when enabled, so the default keeps its RNG stream (and its weights, bit for bit)
+            expert = (torch.rand(len(sts)) < expert_mix).tolist()
+            actions = [lab if e else int(a) for a, lab, e in zip(actions, labels, expert, strict=True)]
         for j, st in enumerate(sts):
             log.viewpoint.append(st.viewpoint)
             log.view_index.append(st.view_index)

@@ -88,7 +88,8 @@ def iteration_loss(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episode],
         bc = torch.zeros(())
     else:
         bc = rollout(model, env, bc_eps, "teacher", **kw).loss / len(bc_eps)
-    dagger = rollout(model, env, dagger_eps, cfg.dagger_feedback, expl_max_ratio=cfg.expl_max_ratio, **kw).loss / len(dagger_eps)
+    dagger = rollout(model, env, dagger_eps, cfg.dagger_feedback, expl_max_ratio=cfg.expl_max_ratio,
+                     expert_mix=cfg.expert_mix, **kw).loss / len(dagger_eps)
     return cfg.bc_weight * bc + dagger, len(bc_eps) + len(dagger_eps)
 
 
@@ -141,7 +142,8 @@ def iteration_backward(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episo
     else:
         if cfg.official_loss:
             terms = []
-        log = rollout(model, env, dagger_eps, cfg.dagger_feedback, expl_max_ratio=cfg.expl_max_ratio, **kw).log
+        log = rollout(model, env, dagger_eps, cfg.dagger_feedback, expl_max_ratio=cfg.expl_max_ratio,
+                     expert_mix=cfg.expert_mix, **kw).log
         terms.append((dagger_eps, log, 1.0))
         n = len(bc_eps) + len(dagger_eps)
     total = 0.0

@@ -56,6 +56,10 @@ class TrainConfig:
     # episode ends on the predicted STOP (the test-time state distribution, wrong stops included)
     dagger_feedback: str = "sample"
     expl_max_ratio: float = 0.6  # DUET default: explore on 40% of the decisions
+    # beta of DAgger as Ross et al. (2011) define it: the DAgger rollout takes the expert's action at each decision
+    # with this probability and the policy's otherwise (0 = official: the policy's always), so its states stay
+    # nearer the path; the labels are the expert's at every decision either way
+    expert_mix: float = 0.0
     max_steps: int = 15  # decisions per episode (max_action_len)
     eval_every: int = 2_500  # iterations between evaluations + checkpoints (official: 2500)
     eval_splits: tuple[str, ...] = ("val_seen", "val_unseen")  # splits evaluated greedily at each eval
@@ -104,6 +108,8 @@ class TrainConfig:
             raise InputError("train config", f"expected one of {', '.join(DAGGER_FEEDBACKS)}, got {self.dagger_feedback!r}", field="dagger_feedback")
         if not isinstance(self.expl_max_ratio, (int, float)) or isinstance(self.expl_max_ratio, bool) or not 0.0 <= self.expl_max_ratio <= 1.0:
             raise InputError("train config", f"expected a number in [0, 1], got {self.expl_max_ratio!r}", field="expl_max_ratio")
+        if not isinstance(self.expert_mix, (int, float)) or isinstance(self.expert_mix, bool) or not 0.0 <= self.expert_mix <= 1.0:
+            raise InputError("train config", f"expected a probability in [0, 1], got {self.expert_mix!r}", field="expert_mix")
         if not isinstance(self.geometry_dropout, (int, float)) or isinstance(self.geometry_dropout, bool) or not 0.0 <= self.geometry_dropout < 1.0:
             raise InputError("train config", f"expected a probability in [0, 1), got {self.geometry_dropout!r}", field="geometry_dropout")
         if not 0.0 < self.train_fraction <= 1.0:

@@ -155,6 +155,28 @@ def test_expl_sample_is_greedy_or_uniform_and_ends_on_the_predicted_stop(world):
     assert all(res.states[e].viewpoint == last[e][0] for e in wrong_stops)
 
 
+@pytest.mark.parametrize("feedback", ["sample", "expl_sample"])
+def test_expert_mix_one_walks_the_expert_path_zero_is_on_policy(world, feedback):
+    """DAgger's beta: 1 walks the expert's path (the teacher's decisions, on the policy's own rollout mode), 0 is
+    the plain on-policy rollout (same RNG stream), and 0.5 is neither."""
+    data, store, model = world
+    eps = data.episodes("train")
+    env = NavEnv(data, store)
+    teacher = rollout(model, env, eps, "teacher")
+    torch.manual_seed(5)
+    mixed = rollout(model, env, eps, feedback, expert_mix=1.0)
+    assert mixed.log.chosen == teacher.log.chosen and mixed.log.labels == teacher.log.labels
+    assert [s.path for s in mixed.states] == [s.path for s in teacher.states]
+    torch.manual_seed(5)
+    plain = rollout(model, env, eps, feedback)
+    torch.manual_seed(5)
+    zero = rollout(model, env, eps, feedback, expert_mix=0.0)
+    assert zero.log.chosen == plain.log.chosen
+    torch.manual_seed(5)
+    half = rollout(model, env, eps, feedback, expert_mix=0.5)
+    assert half.log.chosen not in (plain.log.chosen, teacher.log.chosen)
+
+
 def test_geometry_ensemble_acts_on_the_mean_log_probability_of_both_streams(world, monkeypatch):
     """At the first decision every stream sees the same state: the ensemble scores it exactly as the plain and the
     geometry-masked rollouts do, and acts on the renormalised mean of the two log-probabilities."""
