@@ -54,7 +54,7 @@ from policy.env import NavEnv
 from policy.evaluate_policy import predict, score_predictions
 from policy.metrics import METRIC_KEYS
 from policy.model import GASAPolicy
-from policy.rollout import DecisionLog, decisions_loss, rollout
+from policy.rollout import DecisionLog, RolloutResult, decisions_loss, rollout
 from policy.train_config import TrainConfig
 
 log = logging.getLogger(__name__)
@@ -74,6 +74,13 @@ def batch_at(n: int, batch_size: int, k: int, seed: int, stream: int) -> list[in
     return out
 
 
+def dagger_rollout(model: GASAPolicy, env: NavEnv, episodes: list[Episode], cfg: TrainConfig, **kw) -> RolloutResult:
+    """The DAgger rollout of one iteration, as `cfg` configures it (feedback, exploration, expert mix); `kw` go to
+    `rollout` (max_steps, bf16, with_loss). One place for both `iteration_loss` and `iteration_backward`."""
+    return rollout(model, env, episodes, cfg.dagger_feedback, expl_max_ratio=cfg.expl_max_ratio,
+                   expert_mix=cfg.expert_mix, **kw)
+
+
 def iteration_loss(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episode], list[Episode]], cfg: TrainConfig) -> tuple[torch.Tensor, int]:
     """The loss of one iteration and the number of rollout episodes it ran; `batches` = (BC batch, DAgger batch).
     The reference objective the tests hold `iteration_backward` to; `sap_warmup` and `geometry_dropout` act in
@@ -88,8 +95,7 @@ def iteration_loss(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episode],
         bc = torch.zeros(())
     else:
         bc = rollout(model, env, bc_eps, "teacher", **kw).loss / len(bc_eps)
-    dagger = rollout(model, env, dagger_eps, cfg.dagger_feedback, expl_max_ratio=cfg.expl_max_ratio,
-                     expert_mix=cfg.expert_mix, **kw).loss / len(dagger_eps)
+    dagger = dagger_rollout(model, env, dagger_eps, cfg, **kw).loss / len(dagger_eps)
     return cfg.bc_weight * bc + dagger, len(bc_eps) + len(dagger_eps)
 
 
@@ -142,8 +148,7 @@ def iteration_backward(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episo
     else:
         if cfg.official_loss:
             terms = []
-        log = rollout(model, env, dagger_eps, cfg.dagger_feedback, expl_max_ratio=cfg.expl_max_ratio,
-                     expert_mix=cfg.expert_mix, **kw).log
+        log = dagger_rollout(model, env, dagger_eps, cfg, **kw).log
         terms.append((dagger_eps, log, 1.0))
         n = len(bc_eps) + len(dagger_eps)
     total = 0.0
