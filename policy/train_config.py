@@ -23,6 +23,16 @@ LR_SCHEDULES = ("constant", "cosine")
 DAGGER_FEEDBACKS = ("sample", "expl_sample")
 
 
+def _check_in_range(value: Any, name: str, expected: str, low: float, high: float, *, low_open: bool = False,
+                    high_open: bool = False) -> None:
+    """Raise the one-line InputError for `name` unless `value` is a real number inside the interval."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if ok:
+        ok = (low < value if low_open else low <= value) and (value < high if high_open else value <= high)
+    if not ok:
+        raise InputError("train config", f"expected {expected}, got {value!r}", field=name)
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     iterations: int = 200_000  # optimizer iterations (official: 200k)
@@ -106,14 +116,10 @@ class TrainConfig:
             raise InputError("train config", f"expected one of {', '.join(MODES)}, got {self.mode!r}", field="mode")
         if self.dagger_feedback not in DAGGER_FEEDBACKS:
             raise InputError("train config", f"expected one of {', '.join(DAGGER_FEEDBACKS)}, got {self.dagger_feedback!r}", field="dagger_feedback")
-        if not isinstance(self.expl_max_ratio, (int, float)) or isinstance(self.expl_max_ratio, bool) or not 0.0 <= self.expl_max_ratio <= 1.0:
-            raise InputError("train config", f"expected a number in [0, 1], got {self.expl_max_ratio!r}", field="expl_max_ratio")
-        if not isinstance(self.expert_mix, (int, float)) or isinstance(self.expert_mix, bool) or not 0.0 <= self.expert_mix <= 1.0:
-            raise InputError("train config", f"expected a probability in [0, 1], got {self.expert_mix!r}", field="expert_mix")
-        if not isinstance(self.geometry_dropout, (int, float)) or isinstance(self.geometry_dropout, bool) or not 0.0 <= self.geometry_dropout < 1.0:
-            raise InputError("train config", f"expected a probability in [0, 1), got {self.geometry_dropout!r}", field="geometry_dropout")
-        if not 0.0 < self.train_fraction <= 1.0:
-            raise InputError("train config", f"expected a fraction in (0, 1], got {self.train_fraction!r}", field="train_fraction")
+        _check_in_range(self.expl_max_ratio, "expl_max_ratio", "a number in [0, 1]", 0.0, 1.0)
+        _check_in_range(self.expert_mix, "expert_mix", "a probability in [0, 1]", 0.0, 1.0)
+        _check_in_range(self.geometry_dropout, "geometry_dropout", "a probability in [0, 1)", 0.0, 1.0, high_open=True)
+        _check_in_range(self.train_fraction, "train_fraction", "a fraction in (0, 1]", 0.0, 1.0, low_open=True)
         if self.best_split not in self.eval_splits:
             raise InputError("train config", f"{self.best_split!r} is not one of eval_splits {list(self.eval_splits)}", field="best_split")
         if self.official_loss and self.mode != "bc+dagger":
