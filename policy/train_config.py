@@ -101,10 +101,10 @@ class TrainConfig:
         for name in ("official_loss", "geometry_ensemble", "blind", "bf16"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError("train config", f"expected true or false, got {getattr(self, name)!r}", field=name)
-        for name in ("lr", "weight_decay", "grad_clip", "bc_weight", "lr_final"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0 or (name in ("lr", "grad_clip") and v == 0):
-                raise InputError("train config", f"expected a {'positive' if name in ('lr', 'grad_clip') else 'non-negative'} number, got {v!r}", field=name)
+        for name in ("lr", "grad_clip"):
+            _check_in_range(getattr(self, name), name, "a positive number", 0.0, math.inf, low_open=True)
+        for name in ("weight_decay", "bc_weight", "lr_final"):
+            _check_in_range(getattr(self, name), name, "a non-negative number", 0.0, math.inf)
         if self.lr_schedule not in LR_SCHEDULES:
             raise InputError("train config", f"expected one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}", field="lr_schedule")
         if self.lr_schedule == "cosine":
