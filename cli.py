@@ -187,6 +187,13 @@ def train_policy(
     dynamic_fusion: Annotated[
         bool, typer.Option(help="add DUET's local branch + dynamic fusion (the official XL run's fusion)")
     ] = False,
+    match_bins: Annotated[
+        int | None,
+        typer.Option(help="override: view-text match features over N instruction bins (0: off, as the paper)"),
+    ] = None,
+    match_only: Annotated[
+        bool, typer.Option(help="the views enter through the match features alone (needs --match-bins)")
+    ] = False,
     official_loss: Annotated[bool, typer.Option(help="only L_DAgger, as the official code")] = False,
     blind: Annotated[bool, typer.Option(help="zero every view latent (vision-free control)")] = False,
     aug: Annotated[Path | None, typer.Option(help="augmentation file (PREVALENT format), mixed 1:1")] = None,
@@ -206,7 +213,8 @@ def train_policy(
                                 mode=mode, bc_warmup=bc_warmup, sap_warmup=sap_warmup, geometry_dropout=geometry_dropout, geometry_ensemble=geometry_ensemble or None, bc_weight=bc_weight, dagger_feedback=dagger_feedback, expert_mix=expert_mix, official_loss=official_loss or None, blind=blind or None,
                                 aug_path=str(aug) if aug else None, init_from=str(init_from) if init_from else None,
                                 train_fraction=train_fraction, seed=seed,
-                                policy={k: v for k, v in (("ablation", ablation), ("dynamic_fusion", dynamic_fusion or None))
+                                policy={k: v for k, v in (("ablation", ablation), ("dynamic_fusion", dynamic_fusion or None),
+                                                                   ("match_bins", match_bins), ("match_only", match_only or None))
                                         if v is not None} or None)  # fmt: skip
     typer.echo(run(cfg, store, data_dir, out, resume=resume).table())
 

@@ -9,6 +9,12 @@ instruction latents; a step counts as grounded when the most similar token is a 
 A policy's cross-attention from a node to the instruction can only find "the pink sofa" by similarity if
 something like this holds after its learned projections; this measures it before any projection.
 
+Second figure, `next_node_top1`: a parameter-free reading of `policy.view_text_match`. At each ground-truth step
+t of an episode of L tokens, every candidate scores max_j w_j s_cj, with s_cj its contrast similarity to token j
+(minus the candidates' mean) and w_j a Gaussian window around the step's expected place in the instruction,
+(t + 1) / T L, width L / 4, T = the mean number of steps of a training path; the step counts when the top-scoring
+candidate leads to the next path node. `next_node_chance` is the mean of 1 / candidates.
+
 Run: .venv/bin/python benchmarks/latent_grounding.py --store runs/demo/latents.zarr --data-dir demo
 """
 
@@ -50,6 +56,18 @@ def step_scores(view: np.ndarray, tokens: np.ndarray, words: list[str], target: 
     return bool(is_target[int(sim.argmax())]), float(is_target.mean())
 
 
+def next_node_hit(views: np.ndarray, tokens: np.ndarray, step: int, mean_steps: float, target: int) -> bool:
+    """Is the candidate with the best windowed contrast similarity (see the module docstring) the target?"""
+    from policy.view_text_match import unit_rows
+
+    sim = unit_rows(views.astype(np.float32).mean(1)) @ unit_rows(tokens).T  # [C, L]
+    sim = sim - sim.mean(axis=0, keepdims=True)
+    length = len(tokens)
+    centre = (step + 1) / mean_steps * length
+    window = np.exp(-0.5 * ((np.arange(length) - centre) / (0.25 * length)) ** 2)
+    return int((sim * window).max(axis=1).argmax()) == target
+
+
 def grounding(store_path: Path, data_dir: Path, split: str, backbone: str, limit: int) -> dict:
     from pipeline.candidates import viewpoint_candidates
     from pipeline.demo.captions import DemoLabeller
@@ -64,6 +82,8 @@ def grounding(store_path: Path, data_dir: Path, split: str, backbone: str, limit
     episodes = labeller.data.episodes(split)[: limit or None]
     ids = vlm.instruction_token_ids([ep.instruction for ep in episodes])
     hits, chance, n = 0, 0.0, 0
+    next_hits, next_chance = 0, 0.0
+    mean_steps = float(np.mean([len(ep.path) - 1 for ep in labeller.data.episodes("train")]))
     for ep, tids in zip(episodes, ids, strict=True):
         tokens = store.instruction_latents(ep.instr_id)
         if len(tids) != len(tokens):
@@ -71,14 +91,19 @@ def grounding(store_path: Path, data_dir: Path, split: str, backbone: str, limit
                                          f"{len(tids)} (a store of another tokenizer?)")  # fmt: skip
         words = token_words(vlm.tokenizer.convert_ids_to_tokens(tids))
         graph = labeller.data.graph(ep.scan)
-        for a, b in zip(ep.path[:-1], ep.path[1:], strict=True):
-            cand = next(c for c in viewpoint_candidates(graph, a) if c.viewpoint == b)
-            view = store.view_latents([store.view_row[(ep.scan, a, cand.view_index)]])[0]
+        for t, (a, b) in enumerate(zip(ep.path[:-1], ep.path[1:], strict=True)):
+            cands = viewpoint_candidates(graph, a)
+            views = store.view_latents([store.view_row[(ep.scan, a, c.view_index)] for c in cands])
+            target_index = next(i for i, c in enumerate(cands) if c.viewpoint == b)
+            next_hits += next_node_hit(views, tokens, t, mean_steps, target_index)
+            next_chance += 1 / len(cands)
+            view = views[target_index]
             target = {w for phrase in labeller.target_words(ep.scan, a, b) for w in phrase.split() if w != "room"}
             hit, share = step_scores(view, tokens, words, target)
             hits, chance, n = hits + hit, chance + share, n + 1
     return {"store": str(store_path), "split": split, "steps": n, "grounded_top1": 100 * hits / max(n, 1),
-            "chance": 100 * chance / max(n, 1)}  # fmt: skip
+            "chance": 100 * chance / max(n, 1), "next_node_top1": 100 * next_hits / max(n, 1),
+            "next_node_chance": 100 * next_chance / max(n, 1), "mean_train_steps": round(mean_steps, 2)}  # fmt: skip
 
 
 def main() -> None:

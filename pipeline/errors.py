@@ -41,6 +41,12 @@ def check_int(value: Any, where: str | Path, field: str, minimum: int) -> None:
         raise InputError(where, f"expected {expected}, got {value!r}", field=field)
 
 
+def check_bool(value: Any, where: str | Path, field: str) -> None:
+    """Raise the one-line InputError for config `field` of `where` unless `value` is true or false (not 0 or 1)."""
+    if not isinstance(value, bool):
+        raise InputError(where, f"expected true or false, got {value!r}", field=field)
+
+
 def check_number(
     value: Any,
     where: str | Path,

@@ -33,7 +33,7 @@ import torch
 
 from pipeline import prompts
 from pipeline.datadir import DataDir
-from pipeline.errors import InputError, check_int, check_number
+from pipeline.errors import InputError, check_bool, check_int, check_number
 from pipeline.jsonio import read_json
 from pipeline.navgpt_instruct import Stage1Record, read_stage1_records
 from pipeline.precision import bf16_is_fast
@@ -77,8 +77,7 @@ class Stage1Config:
         check_number(self.lr, WHERE, "lr", "a positive number", low_open=True)
         for name in ("warmup_start_lr", "weight_decay", "grounding_weight", "val_repetition_penalty"):
             check_number(getattr(self, name), WHERE, name, "a non-negative number")
-        if not isinstance(self.bf16, bool):
-            raise InputError(WHERE, f"expected true or false, got {self.bf16!r}", field="bf16")
+        check_bool(self.bf16, WHERE, "bf16")
 
     @classmethod
     def from_json(cls, path: str | Path, **overrides: Any) -> Stage1Config:

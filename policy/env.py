@@ -19,6 +19,7 @@ from pipeline.errors import InputError
 from pipeline.graph import NavGraph
 from pipeline.store import LatentStore
 from policy.graph_map import GraphMap
+from policy.view_text_match import unit_rows
 
 
 @dataclass
@@ -49,6 +50,8 @@ class NavEnv:
         self.store = store
         self.blind = blind
         self._cands: dict[tuple[str, str], tuple[list[Candidate], np.ndarray]] = {}
+        self._unit_views: dict[int, np.ndarray] = {}  # store row -> [d] unit pooled view latent (match features)
+        self._unit_text: dict[str, np.ndarray] = {}  # instr_id -> [L, d] unit token latents
 
     def candidates(self, scan: str, vp: str) -> tuple[list[Candidate], np.ndarray]:
         """The candidates of a viewpoint and the store rows of their views ([C] int64)."""
@@ -79,6 +82,24 @@ class NavEnv:
         if self.blind:
             return np.zeros((len(rows), 32, self.store.d_model), dtype=np.float16)
         return self.store.view_latents(rows)
+
+    def unit_views(self, rows: np.ndarray) -> np.ndarray:
+        """[n, d] float32 unit vectors of the views' latents pooled over their 32 tokens (zeros when blind),
+        cached per store row: the view side of `policy.view_text_match`."""
+        missing = sorted({int(r) for r in rows} - self._unit_views.keys())
+        if missing:
+            pooled = unit_rows(self.view_latents(np.asarray(missing)).astype(np.float32).mean(axis=1))
+            self._unit_views.update(zip(missing, pooled, strict=True))
+        if not len(rows):
+            return np.zeros((0, self.store.d_model), dtype=np.float32)
+        return np.stack([self._unit_views[int(r)] for r in rows])
+
+    def unit_instruction(self, ep: Episode) -> np.ndarray:
+        """[L, d] float32 unit vectors of the instruction's token latents, cached per instruction."""
+        hit = self._unit_text.get(ep.instr_id)
+        if hit is None:
+            hit = self._unit_text[ep.instr_id] = unit_rows(self.store.instruction_latents(ep.instr_id))
+        return hit
 
     def move(self, st: EpisodeState, target: str) -> None:
         """Walk to `target` along the partial-graph shortest path, recording every hop; after each hop face the

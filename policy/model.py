@@ -41,6 +41,7 @@ from policy.layers import (
     packed,
     padded,
 )
+from policy.view_text_match import match_dim
 
 ABLATIONS = ("full", "no-policy")
 ATTENTION_KERNELS = ("math", "sdpa")
@@ -60,14 +61,18 @@ class PolicyConfig:
     ablation: str = "full"  # "full" | "no-policy": Table 5 "w/o policy model" (NavGPT-2 single_action_head)
     dynamic_fusion: bool = False  # DUET local branch + learned global/local fusion (the official XL log used it)
     attention: str = "math"  # attention kernel: "math" (explicit softmax) | "sdpa"
+    match_bins: int = 0  # > 0: add `policy.view_text_match` features with this many instruction bins (0 = paper)
+    match_only: bool = False  # the views enter through the match features alone (no learned view-latent embedding)
 
     def __post_init__(self) -> None:
         for name in ("hidden", "heads", "graph_layers", "ffn", "step_table", "n_query"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"PolicyConfig.{name} must be a positive int, got {value!r}")
-        if not isinstance(self.pano_layers, int) or self.pano_layers < 0:
-            raise ValueError(f"PolicyConfig.pano_layers must be an int >= 0, got {self.pano_layers!r}")
+        for name in ("pano_layers", "match_bins"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"PolicyConfig.{name} must be an int >= 0, got {value!r}")
         if self.hidden % self.heads:
             raise ValueError(f"PolicyConfig.hidden={self.hidden} is not a multiple of heads={self.heads}")
         for name in ("dropout", "feat_dropout"):
@@ -77,6 +82,10 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.ablation must be one of {ABLATIONS}, got {self.ablation!r}")
         if self.attention not in ATTENTION_KERNELS:
             raise ValueError(f"PolicyConfig.attention must be one of {ATTENTION_KERNELS}, got {self.attention!r}")
+        if not isinstance(self.match_only, bool):
+            raise ValueError(f"PolicyConfig.match_only must be true or false, got {self.match_only!r}")
+        if self.match_only and not self.match_bins:
+            raise ValueError("PolicyConfig.match_only=True needs match_bins > 0 (the features it keeps)")
         if self.dynamic_fusion and self.ablation == "no-policy":
             raise ValueError("PolicyConfig.dynamic_fusion=True needs ablation='full' (the local branch cross-attends)")
 
@@ -148,6 +157,9 @@ class GASAPolicy(nn.Module):
         self.loc_linear = nn.Linear(LOC_DIM, h) if self.use_loc else None
         self.loc_norm = nn.LayerNorm(h, eps=LN_EPS) if self.use_loc else None
         self.pano_norm = nn.LayerNorm(h, eps=LN_EPS) if self.use_loc else None
+        # view-text match features (off by default): Linear + LayerNorm, added like the location features
+        self.match_linear = nn.Linear(match_dim(cfg.match_bins), h) if cfg.match_bins else None
+        self.match_norm = nn.LayerNorm(h, eps=LN_EPS) if cfg.match_bins else None
         self.pano_layers = nn.ModuleList(
             PanoLayer(h, cfg.heads, cfg.ffn, cfg.dropout, kernel) for _ in range(cfg.n_pano_layers)
         )
@@ -201,20 +213,30 @@ class GASAPolicy(nn.Module):
 
     def encode_panorama(self, pano: PanoramaBatch) -> Tensor:
         """Current candidates -> [B, C, H] embeddings (zero for padded candidates)."""
-        views, loc, mask = pano
+        views, loc, mask = pano.view_latents, pano.loc_features, pano.mask
         b, c, q, d = views.shape
         if q != self.cfg.n_query or d != self.d_llm:
             raise ValueError(
                 f"encode_panorama: view_latents {tuple(views.shape)}, want [B, C, {self.cfg.n_query}, {self.d_llm}]"
             )
-        real = mask.reshape(-1).nonzero().squeeze(1)  # [n] flat indices of real candidates
-        tokens = self.view_norm(self.view_proj(self.feat_drop(views.reshape(b * c, q, d)[real])))  # [n, Q, H]
-        # the 1x1 Conv1d over the Q tokens as a [1, Q] x [n, Q, H] matmul: the same function, without mkldnn's
-        # re-layout of the [n, Q, 1, H] input and its convolution backward (3% of a profiled XL step)
-        w, bias = self.token_merge.weight.view(1, q), self.token_merge.bias
-        merged = torch.matmul(w.to(tokens.dtype), tokens).squeeze(-2) + bias.to(tokens.dtype)  # [n, H]
-        x = merged.new_zeros(b * c, merged.shape[-1]).index_copy(0, real, merged).view(b, c, -1)  # [B, C, H]
+        if self.cfg.match_only:  # the view-latent embedding sees zeros, as a blind policy's
+            x = views.new_zeros(b, c, self.cfg.hidden)
+        else:
+            real = mask.reshape(-1).nonzero().squeeze(1)  # [n] flat indices of real candidates
+            tokens = self.view_norm(self.view_proj(self.feat_drop(views.reshape(b * c, q, d)[real])))  # [n, Q, H]
+            # the 1x1 Conv1d over the Q tokens as a [1, Q] x [n, Q, H] matmul: the same function, without mkldnn's
+            # re-layout of the [n, Q, 1, H] input and its convolution backward (3% of a profiled XL step)
+            w, bias = self.token_merge.weight.view(1, q), self.token_merge.bias
+            merged = torch.matmul(w.to(tokens.dtype), tokens).squeeze(-2) + bias.to(tokens.dtype)  # [n, H]
+            x = merged.new_zeros(b * c, merged.shape[-1]).index_copy(0, real, merged).view(b, c, -1)  # [B, C, H]
         x = self.img_norm(self.img_linear(x))
+        if self.match_linear is not None:
+            assert self.match_norm is not None
+            if pano.match is None or pano.match.shape != (b, c, self.match_linear.in_features):
+                got = None if pano.match is None else tuple(pano.match.shape)
+                raise ValueError(f"encode_panorama: match_bins={self.cfg.match_bins} needs match features "
+                                 f"[{b}, {c}, {self.match_linear.in_features}], got {got}")  # fmt: skip
+            x = x + self.match_norm(self.match_linear(pano.match.to(x.dtype)))
         if self.use_loc:
             assert self.loc_linear is not None and self.loc_norm is not None and self.pano_norm is not None
             x = self.pano_norm(x + self.loc_norm(self.loc_linear(loc)))
@@ -299,7 +321,8 @@ class PolicyFlops(NamedTuple):
 
 
 def policy_flops(cfg: PolicyConfig, d_llm: int, batch: int, n_cand: int, n_tokens: int, n_nodes: int) -> PolicyFlops:
-    """Analytic forward FLOPs of GASAPolicy at padded sizes (checked against torch's FlopCounterMode)."""
+    """Analytic forward matmul FLOPs of GASAPolicy at padded sizes: equal to torch's FlopCounterMode count of each
+    call when no row is padding (tests/test_policy_model.py)."""
     h, f, bt = cfg.hidden, cfg.ffn, batch
 
     def layer(tokens: int, keys_self: int, keys_cross: int, cross: bool) -> int:  # one GraphLayer/PanoLayer
@@ -314,11 +337,14 @@ def policy_flops(cfg: PolicyConfig, d_llm: int, batch: int, n_cand: int, n_token
 
     instruction = 2 * bt * n_tokens * d_llm * 2 * h * cfg.n_instruction_layers
     views = bt * n_cand
-    panorama = 2 * views * cfg.n_query * d_llm * h + 2 * views * cfg.n_query * h + 2 * views * h * h
+    panorama = 2 * views * h * h  # img_linear
+    if not cfg.match_only:  # view projection + token merge
+        panorama += 2 * views * cfg.n_query * d_llm * h + 2 * views * cfg.n_query * h
     if cfg.cross_attention:
         panorama += 2 * views * LOC_DIM * h
+    panorama += 2 * views * match_dim(cfg.match_bins) * h
     panorama += cfg.n_pano_layers * layer(n_cand, n_cand, 0, cross=False)
-    graph = 2 * bt * n_nodes * LOC_DIM * h + 2 * bt * n_nodes * n_nodes  # position embedding, sprel Linear(1, 1)
+    graph = 2 * bt * n_nodes * LOC_DIM * h  # position embedding (the sprel `w * d + b` is elementwise, not a matmul)
     graph += cfg.n_graph_layers * layer(n_nodes, n_nodes, n_tokens, cfg.cross_attention) + head(n_nodes)
     if cfg.dynamic_fusion:
         graph += cfg.n_graph_layers * layer(1 + n_cand, 1 + n_cand, n_tokens, cross=True)

@@ -49,6 +49,7 @@ from policy.batch import (
 )
 from policy.env import EpisodeState, NavEnv, expert_action
 from policy.model import GASAPolicy
+from policy.view_text_match import match_features
 
 FEEDBACKS = ("teacher", "sample", "expl_sample", "argmax")
 MAX_STEPS = 15  # DUET / NavGPT-2 max_action_len for R2R
@@ -112,13 +113,22 @@ def _observations(env: NavEnv, states: list[EpisodeState]):
     return cands, rows, locs
 
 
+def _matches(env: NavEnv, states: list[EpisodeState], rows: list[np.ndarray], step: int, bins: int):
+    """`policy.view_text_match` features [c, M] of each state's candidates at decision `step` (None if off)."""
+    if not bins:
+        return None
+    return [match_features(env.unit_views(r), env.unit_instruction(st.episode), step, bins)
+            for st, r in zip(states, rows, strict=True)]  # fmt: skip
+
+
 def _panorama(env: NavEnv, states: list[EpisodeState], dtype: torch.dtype):
     """Candidates of each state and their padded panorama batch."""
     cands, rows, locs = _observations(env, states)
     return cands, _panorama_batch(env, rows, locs, dtype)
 
 
-def _panorama_batch(env: NavEnv, rows: list[np.ndarray], locs: list[np.ndarray], dtype: torch.dtype) -> PanoramaBatch:
+def _panorama_batch(env: NavEnv, rows: list[np.ndarray], locs: list[np.ndarray], dtype: torch.dtype,
+                    matches: list[np.ndarray] | None = None) -> PanoramaBatch:  # fmt: skip
     b, c = len(rows), _round_up(max(len(r) for r in rows), CAND_BUCKET)
     loc = np.zeros((b, c, LOC_DIM), dtype=np.float32)
     mask = np.zeros((b, c), dtype=bool)
@@ -129,7 +139,13 @@ def _panorama_batch(env: NavEnv, rows: list[np.ndarray], locs: list[np.ndarray],
     flat = np.concatenate(rows)
     if len(flat) and not env.blind:
         views[torch.from_numpy(mask)] = torch.from_numpy(env.view_latents(flat)).to(dtype)
-    return PanoramaBatch(views, torch.from_numpy(loc), torch.from_numpy(mask))
+    match = None
+    if matches is not None:
+        m = np.zeros((b, c, matches[0].shape[1]), dtype=np.float32)
+        for i, x in enumerate(matches):
+            m[i, : len(x)] = x
+        match = torch.from_numpy(m)
+    return PanoramaBatch(views, torch.from_numpy(loc), torch.from_numpy(mask), match)
 
 
 def _graph_features(st: EpisodeState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -226,10 +242,15 @@ class DecisionLog:
     visit; a ghost node: every observation of it so far), exactly the sums/counts of the sequential rollout.
     """
 
+    # the per-decision lists a subset keeps as they are (episode and recipe are renumbered)
+    PER_DECISION = ("cand_rows", "cand_loc", "cand_match", "step_ids", "pos", "action_mask", "dists", "cand_node",
+                    "labels")  # fmt: skip
+
     def __init__(self) -> None:
         self.episode: list[int] = []
         self.cand_rows: list[np.ndarray] = []  # [c_s] store rows
         self.cand_loc: list[np.ndarray] = []  # [c_s, 14]
+        self.cand_match: list[np.ndarray] = []  # [c_s, M] view-text match features (PolicyConfig.match_bins > 0)
         self.step_ids: list[np.ndarray] = []  # [1 + k_s]
         self.pos: list[np.ndarray] = []  # [1 + k_s, 14]
         self.action_mask: list[np.ndarray] = []  # [1 + k_s]
@@ -250,8 +271,9 @@ class DecisionLog:
         keep = [s for s, e in enumerate(self.episode) if lo <= e < hi]
         new = {s: i for i, s in enumerate(keep)}
         out = DecisionLog()
-        for name in ("cand_rows", "cand_loc", "step_ids", "pos", "action_mask", "dists", "cand_node", "labels"):
-            getattr(out, name).extend(getattr(self, name)[s] for s in keep)
+        for name in self.PER_DECISION:
+            if getattr(self, name):  # cand_match is empty when the features are off
+                getattr(out, name).extend(getattr(self, name)[s] for s in keep)
         out.episode = [self.episode[s] - lo for s in keep]
         out.recipe = [[(j, new[s2], c2, w) for j, s2, c2, w in self.recipe[s]] for s in keep]
         return out
@@ -287,6 +309,7 @@ def decisions_loss(model: GASAPolicy, env: NavEnv, episodes: list[Episode], log:
     k = _round_up(max(len(m) - 1 for m in log.action_mask), NODE_BUCKET)
     d, h = env.store.d_model, model.cfg.hidden
     loc = np.zeros((n_dec, c, LOC_DIM), np.float32)
+    match = np.zeros((n_dec, c, log.cand_match[0].shape[1]), np.float32) if log.cand_match else None
     cmask = np.zeros((n_dec, c), bool)
     step_ids = np.zeros((n_dec, 1 + k), np.int64)
     pos = np.zeros((n_dec, 1 + k, LOC_DIM), np.float32)
@@ -302,6 +325,8 @@ def decisions_loss(model: GASAPolicy, env: NavEnv, episodes: list[Episode], log:
         z = int(slot[s])
         nc, nk = len(log.cand_rows[s]), len(log.action_mask[s]) - 1
         loc[z, :nc], cmask[z, :nc] = log.cand_loc[s], True
+        if match is not None:
+            match[z, :nc] = log.cand_match[s]
         step_ids[z, : nk + 1], pos[z, : nk + 1] = log.step_ids[s], log.pos[s]
         node_mask[z, : nk + 1], action_mask[z, : nk + 1] = True, log.action_mask[s]
         dists[z, 1 : nk + 1, 1 : nk + 1] = log.dists[s]
@@ -322,7 +347,9 @@ def decisions_loss(model: GASAPolicy, env: NavEnv, episodes: list[Episode], log:
     if len(rows) and not env.blind:
         views[torch.from_numpy(cmask)] = torch.from_numpy(env.view_latents(rows)).to(dtype)
     with autocast_context(bf16)():
-        cand = model.encode_panorama(PanoramaBatch(views, torch.from_numpy(loc), torch.from_numpy(cmask))).float()
+        pano = PanoramaBatch(views, torch.from_numpy(loc), torch.from_numpy(cmask),
+                             None if match is None else torch.from_numpy(match))  # fmt: skip
+        cand = model.encode_panorama(pano).float()
         flat = cand.reshape(n_dec * c, h)
         nodes = flat.new_zeros(n_dec * k, h)
         if tgt:
@@ -362,13 +389,14 @@ class _NodeStream:
     def empty(cls, b: int, h: int) -> _NodeStream:
         return cls(torch.zeros(b, 0, h), np.zeros((b, 0), dtype=np.float32))
 
-    def score(self, model, env, run, sts, cands, rows, loc, feats, k, mem, cand_nodes, dtype) -> tuple[Tensor, Tensor]:
+    def score(self, model, env, run, sts, cands, rows, loc, feats, k, mem, cand_nodes, dtype,
+              matches=None) -> tuple[Tensor, Tensor]:  # fmt: skip
         """Update the node embeddings with this step's observations and return the logits [len(run), 1 + k]
         of the running episodes and their action mask (`cand_nodes`: the step's logged graph node of each
         candidate)."""
         b, h = self.sums.shape[0], self.sums.shape[2]
         with torch.no_grad():
-            pano = _panorama_batch(env, rows, loc, dtype)
+            pano = _panorama_batch(env, rows, loc, dtype, matches)
             cand_emb = model.encode_panorama(pano).float()  # [b, C, H]
             if k > self.sums.shape[1]:
                 self.sums = torch.cat([self.sums, self.sums.new_zeros(b, k - self.sums.shape[1], h)], dim=1)
@@ -432,6 +460,7 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
             cs, _ = env.candidates(st.episode.scan, st.viewpoint)
             st.gmap.observe(st.viewpoint, t, [c.viewpoint for c in cs], [c.distance_m for c in cs])
         cands, rows, loc = _observations(env, sts)
+        matches = _matches(env, sts, rows, t, model.cfg.match_bins)
         stream_loc = [[np.zeros_like(x) for x in loc] if masked else loc for masked in masks]
         loc = stream_loc[0]
         k = _round_up(max(len(states[i].gmap.nodes) for i in run), NODE_BUCKET)
@@ -454,6 +483,8 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
             log.episode.append(i)
             log.cand_rows.append(rows[j])
             log.cand_loc.append(loc[j])
+            if matches is not None:
+                log.cand_match.append(matches[j])
             log.step_ids.append(feats[j][0])
             log.pos.append(feats[j][1])
             log.action_mask.append(feats[j][2])
@@ -468,7 +499,8 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
                 # the running episodes' instruction memory, re-gathered only when an episode has ended since
                 # the last step (the gather copies every layer's keys/values: 14% of a demo evaluation)
                 mem, mem_rows = (memory if len(run) == b else memory.select(torch.tensor(run))), run
-            scored = [stream.score(model, env, run, sts, cands, rows, sl, sf, k, mem, log.cand_node[s0:], dtype)
+            scored = [stream.score(model, env, run, sts, cands, rows, sl, sf, k, mem, log.cand_node[s0:], dtype,
+                                   matches)
                       for stream, sl, sf in zip(streams, stream_loc, stream_feats, strict=True)]  # fmt: skip
             stream_logits, action_mask = [lg for lg, _ in scored], scored[0][1]  # the streams share the mask
             # a geometry ensemble averages the streams' log-probabilities (a product of experts)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import InputError, check_int, check_number
+from pipeline.errors import InputError, check_bool, check_int, check_number
 from pipeline.jsonio import read_json
 from pipeline.precision import bf16_is_fast
 from policy.model import PolicyConfig
@@ -86,8 +86,7 @@ class TrainConfig:
         for name in ("eval_limit", "threads", "seed", "bc_warmup", "sap_warmup", "lr_decay_start"):
             check_int(getattr(self, name), WHERE, name, 0)
         for name in ("official_loss", "geometry_ensemble", "blind", "bf16"):
-            if not isinstance(getattr(self, name), bool):
-                raise InputError(WHERE, f"expected true or false, got {getattr(self, name)!r}", field=name)
+            check_bool(getattr(self, name), WHERE, name)
         for name in ("lr", "grad_clip"):
             check_number(getattr(self, name), WHERE, name, "a positive number", low_open=True)
         for name in ("weight_decay", "bc_weight", "lr_final"):

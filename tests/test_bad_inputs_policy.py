@@ -160,6 +160,16 @@ def _(root, request):
     return _train(root, "sap_warmup", "int >= 0, got -1", "--sap-warmup", "-1")
 
 
+@case("train_match_bins_negative")
+def _(root, request):
+    return _train(root, "match_bins", "int >= 0, got -1", "--match-bins", "-1")
+
+
+@case("train_match_only_without_bins")
+def _(root, request):
+    return _train(root, "match_only", "needs match_bins > 0", "--match-only")
+
+
 @case("train_lr_schedule_unknown")
 def _(root, request):
     return _train(root, "lr_schedule", "constant, cosine, got 'linear'", "--lr-schedule", "linear")

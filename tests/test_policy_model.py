@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from policy.batch import GraphBatch, InstructionBatch
@@ -76,3 +77,64 @@ def test_packing_round_trip():
     assert Packing.of(torch.ones(2, 3, dtype=torch.bool)) is None
     g = p.regroup(1)  # both rows in one group: 3 real tokens, left-aligned
     assert (g.rows, g.width, g.index.tolist()) == (1, 3, [0, 1, 2])
+
+
+def _flop_inputs(cfg: PolicyConfig, b: int, c: int, length: int, n: int):
+    from policy.batch import LOC_DIM, PanoramaBatch
+    from policy.view_text_match import match_dim
+
+    gen = torch.Generator().manual_seed(0)
+    instr = InstructionBatch(torch.randn(b, length, D_LLM, generator=gen), torch.ones(b, length, dtype=torch.bool))
+    match = torch.randn(b, c, match_dim(cfg.match_bins), generator=gen) if cfg.match_bins else None
+    pano = PanoramaBatch(torch.randn(b, c, cfg.n_query, D_LLM, generator=gen), torch.randn(b, c, LOC_DIM, generator=gen),
+                         torch.ones(b, c, dtype=torch.bool), match)  # fmt: skip
+    graph = GraphBatch(torch.randn(b, n, cfg.hidden, generator=gen), torch.zeros(b, n, dtype=torch.long),
+                       torch.randn(b, n, LOC_DIM, generator=gen), torch.ones(b, n, dtype=torch.bool),
+                       torch.ones(b, n, dtype=torch.bool), torch.rand(b, n, n, generator=gen))  # fmt: skip
+    return instr, pano, graph
+
+
+def test_analytic_flops_equal_torchs_count():
+    """`policy_flops` (the benchmarks' GFLOP/s) = torch's FlopCounterMode of each call, with every option."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from policy.batch import LocalBatch
+    from policy.model import policy_flops
+
+    b, c, length, n = 3, 4, 7, 6
+    for change in ({}, {"match_bins": 3}, {"match_bins": 2, "match_only": True}, {"dynamic_fusion": True},
+                   {"ablation": "no-policy"}):  # fmt: skip
+        cfg = PolicyConfig(hidden=H, heads=4, ffn=64, graph_layers=2, **change)
+        model = GASAPolicy(cfg, D_LLM).eval()
+        instr, pano, graph = _flop_inputs(cfg, b, c, length, n)
+        counted = []
+        with torch.no_grad():
+            for call in ("instruction", "panorama", "graph"):
+                with FlopCounterMode(display=False) as fc:
+                    if call == "instruction":
+                        memory = model.encode_instruction(instr)
+                    elif call == "panorama":
+                        cand = model.encode_panorama(pano)
+                    else:
+                        local = (
+                            LocalBatch(cand, pano.mask, torch.arange(1, c + 1).repeat(b, 1))
+                            if cfg.dynamic_fusion
+                            else None
+                        )
+                        model.score_nodes(graph, memory, local)
+                counted.append(fc.get_total_flops())
+        assert tuple(policy_flops(cfg, D_LLM, b, c, length, n)) == tuple(counted), change
+
+
+def test_match_only_reads_the_views_through_the_match_features_alone():
+    cfg = PolicyConfig(hidden=H, heads=4, ffn=64, graph_layers=2, match_bins=2, match_only=True)
+    model = GASAPolicy(cfg, D_LLM).eval()
+    _, pano, _ = _flop_inputs(cfg, 2, 3, 5, 4)
+    with torch.no_grad():
+        out = model.encode_panorama(pano)
+        same = model.encode_panorama(pano._replace(view_latents=torch.zeros_like(pano.view_latents)))
+        other = model.encode_panorama(pano._replace(match=pano.match + 1.0))
+    torch.testing.assert_close(out, same, rtol=0, atol=0)
+    assert not torch.allclose(out, other)
+    with pytest.raises(ValueError, match="match_only=True needs match_bins > 0"):
+        PolicyConfig(match_only=True)

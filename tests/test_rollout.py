@@ -15,6 +15,7 @@ from policy.env import NavEnv, expert_action
 from policy.evaluate_policy import score_predictions
 from policy.model import GASAPolicy, PolicyConfig
 from policy.rollout import _end, _panorama, rollout
+from policy.view_text_match import match_features
 
 TINY = PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2)
 SPLITS = ["train", "val_seen", "val_unseen"]
@@ -204,19 +205,43 @@ def test_geometry_ensemble_acts_on_the_mean_log_probability_of_both_streams(worl
         rollout(model, env, eps, "sample", geometry_ensemble=True)
 
 
-@pytest.mark.parametrize("fusion", [False, True])
-def test_batched_loss_pass_equals_the_sequential_decisions(world, fusion):
+@pytest.mark.parametrize("variant", ["plain", "fusion", "match"])
+def test_batched_loss_pass_equals_the_sequential_decisions(world, variant):
     """The loss recomputed in one batched pass from the log = the per-step losses of the sequential forward,
-    with the DUET local branch (dynamic fusion) too."""
+    with the DUET local branch (dynamic fusion) and with the view-text match features too."""
     data, store, model = world
-    if fusion:
+    if variant != "plain":
         torch.manual_seed(0)
-        model = GASAPolicy(dataclasses.replace(TINY, dynamic_fusion=True), store.d_model).eval()
+        change = {"dynamic_fusion": True} if variant == "fusion" else {"match_bins": 4}
+        model = GASAPolicy(dataclasses.replace(TINY, **change), store.d_model).eval()
     eps = data.episodes("train")[:6]
     res = rollout(model, NavEnv(data, store), eps, "argmax", with_loss=True, bf16=False)
     assert len(res.log) == res.decisions > len(eps)
     assert res.loss.item() == pytest.approx(sum(res.log.inline_ce), rel=1e-4)
     assert all(len(n) == len(r) and (n > 0).all() for n, r in zip(res.log.cand_node, res.log.cand_rows, strict=True))
+
+
+def test_match_features_reach_the_logits_and_vanish_when_blind(world):
+    """match_bins > 0: the logged features are the step's `match_features` (row t of the grid), they change the
+    decision logits (not a dead flag), and a blind environment's are all zero."""
+    data, store, _ = world
+    torch.manual_seed(0)
+    model = GASAPolicy(dataclasses.replace(TINY, match_bins=4), store.d_model).eval()
+    eps = data.episodes("train")[:4]
+    env = NavEnv(data, store)
+    res = rollout(model, env, eps, "argmax", with_loss=True, bf16=False)
+    assert len(res.log.cand_match) == len(res.log)
+    first = res.log.cand_match[0].reshape(len(res.log.cand_rows[0]), -1, 4)
+    assert first[:, 0].any() and not first[:, 1:].any()  # decision 0 of episode 0 fills row 0 only
+    views = env.unit_views(res.log.cand_rows[0])
+    want = match_features(views, env.unit_instruction(eps[0]), 0, 4)
+    np.testing.assert_array_equal(res.log.cand_match[0], want)
+    with torch.no_grad():
+        model.match_linear.weight.normal_(0.0, 1.0, generator=torch.Generator().manual_seed(1))  # LN: not a scale
+    after = rollout(model, NavEnv(data, store), eps, "argmax", with_loss=True, bf16=False).loss.item()
+    assert after != pytest.approx(res.loss.item(), rel=1e-3)
+    blind = rollout(model, NavEnv(data, store, blind=True), eps, "argmax", with_loss=True, bf16=False)
+    assert not any(m.any() for m in blind.log.cand_match)
 
 
 def test_dynamic_fusion_uses_the_local_branch(world):

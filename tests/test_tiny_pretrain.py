@@ -117,3 +117,20 @@ def test_shipped_tiny_describes_unseen_houses(tiny_world):
         scores[name] = caption_scores(describe(vlm, render_views(lab, labels, vlm)), labels)
     assert scores["tiny"]["destination_acc"] >= 50.0, scores
     assert scores["tiny-random"]["destination_acc"] <= 5.0, scores
+
+
+@pytest.mark.slow
+def test_shipped_tiny_aligned_puts_views_and_phrases_in_one_space(tiny_world):
+    """The shipped `tiny-aligned` (`pretrain-tiny --align-weight 1`): on new houses, the fact phrase whose latent is
+    nearest a view's is one of its facts far above chance; the caption-only `tiny` is near chance."""
+    from pipeline.tiny_pretrain import fact_retrieval, render_views
+
+    lab = DemoLabeller(tiny_world)
+    labels = lab.split_labels("val_unseen")
+    labels = [labels[i] for i in np.random.default_rng(0).choice(len(labels), 48, replace=False)]
+    scores = {}
+    for name in ("tiny-aligned", "tiny"):
+        vlm = FrozenVLM.load(resolve_backbone(name))
+        scores[name] = fact_retrieval(vlm, render_views(lab, labels, vlm), labels)
+    assert scores["tiny-aligned"]["fact_top1"] >= 50.0, scores
+    assert scores["tiny"]["fact_top1"] <= 20.0, scores
