@@ -102,19 +102,28 @@ def test_pretraining_is_deterministic_and_learns(tiny_world, tmp_path):
     assert vlm.new_token_ids == [] and vlm.placeholder_id == vlm.tokenizer.convert_tokens_to_ids("<image>")
 
 
+def _shipped_scores(world, names: tuple[str, ...], score) -> dict[str, dict[str, float]]:
+    """`score(vlm, pixels, labels)` of each shipped backbone on 48 val_unseen views of `world` (new houses)."""
+    from pipeline.tiny_pretrain import render_views
+
+    lab = DemoLabeller(world)
+    labels = lab.split_labels("val_unseen")
+    labels = [labels[i] for i in np.random.default_rng(0).choice(len(labels), 48, replace=False)]
+    scores = {}
+    for name in names:
+        vlm = FrozenVLM.load(resolve_backbone(name))
+        scores[name] = score(vlm, render_views(lab, labels, vlm), labels)
+    return scores
+
+
 @pytest.mark.slow
 def test_shipped_tiny_describes_unseen_houses(tiny_world):
     """The shipped `tiny` names where a view leads on a world generated with another size (new houses); the
     random one cannot."""
-    from pipeline.tiny_pretrain import caption_scores, describe, render_views
+    from pipeline.tiny_pretrain import caption_scores, describe
 
-    lab = DemoLabeller(tiny_world)
-    labels = lab.split_labels("val_unseen")
-    labels = [labels[i] for i in np.random.default_rng(0).choice(len(labels), 48, replace=False)]
-    scores = {}
-    for name in ("tiny", "tiny-random"):
-        vlm = FrozenVLM.load(resolve_backbone(name))
-        scores[name] = caption_scores(describe(vlm, render_views(lab, labels, vlm)), labels)
+    scores = _shipped_scores(tiny_world, ("tiny", "tiny-random"),
+                             lambda vlm, pixels, labels: caption_scores(describe(vlm, pixels), labels))  # fmt: skip
     assert scores["tiny"]["destination_acc"] >= 50.0, scores
     assert scores["tiny-random"]["destination_acc"] <= 5.0, scores
 
@@ -123,14 +132,8 @@ def test_shipped_tiny_describes_unseen_houses(tiny_world):
 def test_shipped_tiny_aligned_puts_views_and_phrases_in_one_space(tiny_world):
     """The shipped `tiny-aligned` (`pretrain-tiny --align-weight 1`): on new houses, the fact phrase whose latent is
     nearest a view's is one of its facts far above chance; the caption-only `tiny` is near chance."""
-    from pipeline.tiny_pretrain import fact_retrieval, render_views
+    from pipeline.tiny_pretrain import fact_retrieval
 
-    lab = DemoLabeller(tiny_world)
-    labels = lab.split_labels("val_unseen")
-    labels = [labels[i] for i in np.random.default_rng(0).choice(len(labels), 48, replace=False)]
-    scores = {}
-    for name in ("tiny-aligned", "tiny"):
-        vlm = FrozenVLM.load(resolve_backbone(name))
-        scores[name] = fact_retrieval(vlm, render_views(lab, labels, vlm), labels)
+    scores = _shipped_scores(tiny_world, ("tiny-aligned", "tiny"), fact_retrieval)
     assert scores["tiny-aligned"]["fact_top1"] >= 50.0, scores
     assert scores["tiny"]["fact_top1"] <= 20.0, scores
