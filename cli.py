@@ -214,7 +214,7 @@ def train_policy(
                                 aug_path=str(aug) if aug else None, init_from=str(init_from) if init_from else None,
                                 train_fraction=train_fraction, seed=seed,
                                 policy={k: v for k, v in (("ablation", ablation), ("dynamic_fusion", dynamic_fusion or None),
-                                                                   ("match_bins", match_bins), ("match_only", match_only or None))
+                                                          ("match_bins", match_bins), ("match_only", match_only or None))
                                         if v is not None} or None)  # fmt: skip
     typer.echo(run(cfg, store, data_dir, out, resume=resume).table())
 

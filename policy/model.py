@@ -8,7 +8,8 @@ Three calls per episode/step, so that nothing unchanging is recomputed:
   every step: 44% of its forward FLOPs at XL width. Same function, computed once.
 - `encode_panorama` per step: the current candidates' view tokens merged into one vector each (NavGPT-2
   `ImageEmbeddings.forward_per_step`, `llm_token_merge='linear'`), plus location features, then a 2-layer
-  pre-LN transformer over the candidates.
+  pre-LN transformer over the candidates. Optionally (`match_bins` > 0, off as in the paper) plus the
+  parameter-free view-instruction match features of `policy.view_text_match`, or those alone (`match_only`).
 - `score_nodes` per step: DUET's global branch (node + step + position embedding; cross-modal graph layers
   with graph-aware self-attention `w * dist_m + b`; `ClsPrediction` head), optionally fused with DUET's
   local branch (`dynamic_fusion`, NavGPT-2 `fusion != 'global'`).
