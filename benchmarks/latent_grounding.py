@@ -58,10 +58,9 @@ def step_scores(view: np.ndarray, tokens: np.ndarray, words: list[str], target: 
 
 def next_node_hit(views: np.ndarray, tokens: np.ndarray, step: int, mean_steps: float, target: int) -> bool:
     """Is the candidate with the best windowed contrast similarity (see the module docstring) the target?"""
-    from policy.view_text_match import unit_rows
+    from policy.view_text_match import contrast_similarity, unit_rows
 
-    sim = unit_rows(views.astype(np.float32).mean(1)) @ unit_rows(tokens).T  # [C, L]
-    sim = sim - sim.mean(axis=0, keepdims=True)
+    sim = contrast_similarity(unit_rows(views.astype(np.float32).mean(1)), unit_rows(tokens))  # [C, L]
     length = len(tokens)
     centre = (step + 1) / mean_steps * length
     window = np.exp(-0.5 * ((np.arange(length) - centre) / (0.25 * length)) ** 2)

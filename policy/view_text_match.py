@@ -37,6 +37,12 @@ def match_dim(bins: int) -> int:
     return MATCH_STEPS * bins
 
 
+def contrast_similarity(views: np.ndarray, text: np.ndarray) -> np.ndarray:
+    """[C, L] s_cj = v_c . u_j minus its mean over the C candidates (unit rows in, see `unit_rows`)."""
+    sim = views @ text.T
+    return sim - sim.mean(axis=0, keepdims=True)
+
+
 def match_features(views: np.ndarray, text: np.ndarray, step: int, bins: int) -> np.ndarray:
     """[C, MATCH_STEPS * bins] float32 features of one step's candidates (see the module docstring).
 
@@ -50,8 +56,7 @@ def match_features(views: np.ndarray, text: np.ndarray, step: int, bins: int) ->
     out = np.zeros((c, MATCH_STEPS, bins), dtype=np.float32)
     if c == 0 or length == 0:
         return out.reshape(c, -1)
-    sim = views @ text.T  # [C, L]
-    sim = sim - sim.mean(axis=0, keepdims=True)
+    sim = contrast_similarity(views, text)  # [C, L]
     which = (np.arange(length) * bins) // length  # bin of each token position
     row = min(step, MATCH_STEPS - 1)
     for b in range(bins):
