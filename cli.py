@@ -194,6 +194,9 @@ def train_policy(
     match_only: Annotated[
         bool, typer.Option(help="the views enter through the match features alone (needs --match-bins)")
     ] = False,
+    match_window: Annotated[
+        int | None, typer.Option(help="override: match views to means of N instruction tokens (needs --match-bins)")
+    ] = None,
     official_loss: Annotated[bool, typer.Option(help="only L_DAgger, as the official code")] = False,
     blind: Annotated[bool, typer.Option(help="zero every view latent (vision-free control)")] = False,
     aug: Annotated[Path | None, typer.Option(help="augmentation file (PREVALENT format), mixed 1:1")] = None,
@@ -214,7 +217,8 @@ def train_policy(
                                 aug_path=str(aug) if aug else None, init_from=str(init_from) if init_from else None,
                                 train_fraction=train_fraction, seed=seed,
                                 policy={k: v for k, v in (("ablation", ablation), ("dynamic_fusion", dynamic_fusion or None),
-                                                          ("match_bins", match_bins), ("match_only", match_only or None))
+                                                          ("match_bins", match_bins), ("match_only", match_only or None),
+                                                          ("match_window", match_window))
                                         if v is not None} or None)  # fmt: skip
     typer.echo(run(cfg, store, data_dir, out, resume=resume).table())
 

@@ -13,7 +13,8 @@ Second figure, `next_node_top1`: a parameter-free reading of `policy.view_text_m
 t of an episode of L tokens, every candidate scores max_j w_j s_cj, with s_cj its contrast similarity to token j
 (minus the candidates' mean) and w_j a Gaussian window around the step's expected place in the instruction,
 (t + 1) / T L, width L / 4, T = the mean number of steps of a training path; the step counts when the top-scoring
-candidate leads to the next path node. `next_node_chance` is the mean of 1 / candidates.
+candidate leads to the next path node. `next_node_chance` is the mean of 1 / candidates. `--match-window N` reads
+the tokens as `phrase_means` of N (the policy's `--match-window`).
 
 Run: .venv/bin/python benchmarks/latent_grounding.py --store runs/demo/latents.zarr --data-dir demo
 """
@@ -56,18 +57,20 @@ def step_scores(view: np.ndarray, tokens: np.ndarray, words: list[str], target: 
     return bool(is_target[int(sim.argmax())]), float(is_target.mean())
 
 
-def next_node_hit(views: np.ndarray, tokens: np.ndarray, step: int, mean_steps: float, target: int) -> bool:
+def next_node_hit(views: np.ndarray, tokens: np.ndarray, step: int, mean_steps: float, target: int,
+                  phrase_window: int = 1) -> bool:  # fmt: skip
     """Is the candidate with the best windowed contrast similarity (see the module docstring) the target?"""
-    from policy.view_text_match import contrast_similarity, unit_rows
+    from policy.view_text_match import contrast_similarity, phrase_means, unit_rows
 
-    sim = contrast_similarity(unit_rows(views.astype(np.float32).mean(1)), unit_rows(tokens))  # [C, L]
+    text = unit_rows(phrase_means(tokens, phrase_window))
+    sim = contrast_similarity(unit_rows(views.astype(np.float32).mean(1)), text)  # [C, L]
     length = len(tokens)
     centre = (step + 1) / mean_steps * length
     window = np.exp(-0.5 * ((np.arange(length) - centre) / (0.25 * length)) ** 2)
     return int((sim * window).max(axis=1).argmax()) == target
 
 
-def grounding(store_path: Path, data_dir: Path, split: str, backbone: str, limit: int) -> dict:
+def grounding(store_path: Path, data_dir: Path, split: str, backbone: str, limit: int, phrase_window: int = 1) -> dict:
     from pipeline.candidates import viewpoint_candidates
     from pipeline.demo.captions import DemoLabeller
     from pipeline.errors import InputError
@@ -94,7 +97,7 @@ def grounding(store_path: Path, data_dir: Path, split: str, backbone: str, limit
             cands = viewpoint_candidates(graph, a)
             views = store.view_latents([store.view_row[(ep.scan, a, c.view_index)] for c in cands])
             target_index = next(i for i, c in enumerate(cands) if c.viewpoint == b)
-            next_hits += next_node_hit(views, tokens, t, mean_steps, target_index)
+            next_hits += next_node_hit(views, tokens, t, mean_steps, target_index, phrase_window)
             next_chance += 1 / len(cands)
             view = views[target_index]
             target = {w for phrase in labeller.target_words(ep.scan, a, b) for w in phrase.split() if w != "room"}
@@ -102,7 +105,8 @@ def grounding(store_path: Path, data_dir: Path, split: str, backbone: str, limit
             hits, chance, n = hits + hit, chance + share, n + 1
     return {"store": str(store_path), "split": split, "steps": n, "grounded_top1": 100 * hits / max(n, 1),
             "chance": 100 * chance / max(n, 1), "next_node_top1": 100 * next_hits / max(n, 1),
-            "next_node_chance": 100 * next_chance / max(n, 1), "mean_train_steps": round(mean_steps, 2)}  # fmt: skip
+            "next_node_chance": 100 * next_chance / max(n, 1), "mean_train_steps": round(mean_steps, 2),
+            "phrase_window": phrase_window}  # fmt: skip
 
 
 def main() -> None:
@@ -114,13 +118,15 @@ def main() -> None:
     p.add_argument("--split", default="val_unseen")
     p.add_argument("--backbone", default="tiny", help="whose tokenizer made the store's instruction latents")
     p.add_argument("--limit", type=int, default=0, help="first N episodes (0: all)")
+    p.add_argument("--match-window", type=int, default=1, help="next_node_top1 on means of N tokens (phrase_means)")
     args = p.parse_args()
-    if args.limit < 0:
-        print(f"error: --limit expects >= 0, got {args.limit}", file=sys.stderr)
+    if args.limit < 0 or args.match_window < 1:
+        print(f"error: --limit expects >= 0 and --match-window >= 1, got {args.limit}, {args.match_window}",
+              file=sys.stderr)  # fmt: skip
         sys.exit(2)
     t0 = time.perf_counter()
     try:
-        out = grounding(args.store, args.data_dir, args.split, args.backbone, args.limit)
+        out = grounding(args.store, args.data_dir, args.split, args.backbone, args.limit, args.match_window)
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -19,7 +19,7 @@ from pipeline.errors import InputError
 from pipeline.graph import NavGraph
 from pipeline.store import LatentStore
 from policy.graph_map import GraphMap
-from policy.view_text_match import unit_rows
+from policy.view_text_match import phrase_means, unit_rows
 
 
 @dataclass
@@ -51,7 +51,7 @@ class NavEnv:
         self.blind = blind
         self._cands: dict[tuple[str, str], tuple[list[Candidate], np.ndarray]] = {}
         self._unit_views: dict[int, np.ndarray] = {}  # store row -> [d] unit pooled view latent (match features)
-        self._unit_text: dict[str, np.ndarray] = {}  # instr_id -> [L, d] unit token latents
+        self._unit_text: dict[tuple[str, int], np.ndarray] = {}  # (instr_id, window) -> [L, d] unit latents
 
     def candidates(self, scan: str, vp: str) -> tuple[list[Candidate], np.ndarray]:
         """The candidates of a viewpoint and the store rows of their views ([C] int64)."""
@@ -94,11 +94,13 @@ class NavEnv:
             return np.zeros((0, self.store.d_model), dtype=np.float32)
         return np.stack([self._unit_views[int(r)] for r in rows])
 
-    def unit_instruction(self, ep: Episode) -> np.ndarray:
-        """[L, d] float32 unit vectors of the instruction's token latents, cached per instruction."""
-        hit = self._unit_text.get(ep.instr_id)
+    def unit_instruction(self, ep: Episode, window: int = 1) -> np.ndarray:
+        """[L, d] float32 unit vectors of the instruction's token latents, each first averaged with its neighbours
+        over `window` tokens (`policy.view_text_match.phrase_means`), cached per instruction."""
+        hit = self._unit_text.get((ep.instr_id, window))
         if hit is None:
-            hit = self._unit_text[ep.instr_id] = unit_rows(self.store.instruction_latents(ep.instr_id))
+            tokens = phrase_means(self.store.instruction_latents(ep.instr_id), window)
+            hit = self._unit_text[(ep.instr_id, window)] = unit_rows(tokens)
         return hit
 
     def move(self, st: EpisodeState, target: str) -> None:

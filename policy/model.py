@@ -64,9 +64,10 @@ class PolicyConfig:
     attention: str = "math"  # attention kernel: "math" (explicit softmax) | "sdpa"
     match_bins: int = 0  # > 0: add `policy.view_text_match` features with this many instruction bins (0 = paper)
     match_only: bool = False  # the views enter through the match features alone (no learned view-latent embedding)
+    match_window: int = 1  # > 1: match views to means of this many instruction tokens (`phrase_means`)
 
     def __post_init__(self) -> None:
-        for name in ("hidden", "heads", "graph_layers", "ffn", "step_table", "n_query"):
+        for name in ("hidden", "heads", "graph_layers", "ffn", "step_table", "n_query", "match_window"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"PolicyConfig.{name} must be a positive int, got {value!r}")
@@ -87,6 +88,8 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.match_only must be true or false, got {self.match_only!r}")
         if self.match_only and not self.match_bins:
             raise ValueError("PolicyConfig.match_only=True needs match_bins > 0 (the features it keeps)")
+        if self.match_window > 1 and not self.match_bins:
+            raise ValueError(f"PolicyConfig.match_window={self.match_window} needs match_bins > 0")
         if self.dynamic_fusion and self.ablation == "no-policy":
             raise ValueError("PolicyConfig.dynamic_fusion=True needs ablation='full' (the local branch cross-attends)")
 

@@ -48,7 +48,7 @@ from policy.batch import (
     location_features,
 )
 from policy.env import EpisodeState, NavEnv, expert_action
-from policy.model import GASAPolicy
+from policy.model import GASAPolicy, PolicyConfig
 from policy.view_text_match import match_features
 
 FEEDBACKS = ("teacher", "sample", "expl_sample", "argmax")
@@ -113,11 +113,11 @@ def _observations(env: NavEnv, states: list[EpisodeState]):
     return cands, rows, locs
 
 
-def _matches(env: NavEnv, states: list[EpisodeState], rows: list[np.ndarray], step: int, bins: int):
+def _matches(env: NavEnv, states: list[EpisodeState], rows: list[np.ndarray], step: int, cfg: PolicyConfig):
     """`policy.view_text_match` features [c, M] of each state's candidates at decision `step` (None if off)."""
-    if not bins:
+    if not cfg.match_bins:
         return None
-    return [match_features(env.unit_views(r), env.unit_instruction(st.episode), step, bins)
+    return [match_features(env.unit_views(r), env.unit_instruction(st.episode, cfg.match_window), step, cfg.match_bins)
             for st, r in zip(states, rows, strict=True)]  # fmt: skip
 
 
@@ -460,7 +460,7 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
             cs, _ = env.candidates(st.episode.scan, st.viewpoint)
             st.gmap.observe(st.viewpoint, t, [c.viewpoint for c in cs], [c.distance_m for c in cs])
         cands, rows, loc = _observations(env, sts)
-        matches = _matches(env, sts, rows, t, model.cfg.match_bins)
+        matches = _matches(env, sts, rows, t, model.cfg)
         stream_loc = [[np.zeros_like(x) for x in loc] if masked else loc for masked in masks]
         loc = stream_loc[0]
         k = _round_up(max(len(states[i].gmap.nodes) for i in run), NODE_BUCKET)

@@ -17,6 +17,11 @@ Per candidate c of a step t, with v_c its unit pooled view latent and u_j the un
 and the feature vector is m_c placed in row t of a [MATCH_STEPS, bins] grid, flattened: one Linear of it is a
 step-specific weighting of the bins, so the policy can learn "at step 2 look for the words of the second third".
 A blind policy's views are zeros, so its features are zeros.
+
+`window` > 1 (`PolicyConfig.match_window`) first replaces each token latent by the mean of the `window` tokens
+around it (`phrase_means`): the tiny VLM's alignment objective pairs a pooled view latent with the *mean* latent of
+a phrase ("the red table", split into sub-word tokens), not with single tokens; on the aligned demo store a window
+of 3 raises the parameter-free read above from 50.7% to 54.1% of the steps (README, docs/experiments.md).
 """
 
 from __future__ import annotations
@@ -31,6 +36,20 @@ def unit_rows(x: np.ndarray) -> np.ndarray:
     """Rows scaled to unit L2 norm in float32; all-zero rows stay zero."""
     x = np.asarray(x, dtype=np.float32)
     return x / (np.linalg.norm(x, axis=-1, keepdims=True) + EPS)
+
+
+def phrase_means(tokens: np.ndarray, window: int) -> np.ndarray:
+    """[L, D] float32: row j is the mean of rows lo..lo+window-1, lo = j - window // 2, clipped to the sequence
+    (so the first and last rows average fewer tokens); window 1 returns the rows unchanged."""
+    if window < 1:
+        raise ValueError(f"phrase_means: window must be >= 1, got {window}")
+    x = np.asarray(tokens, dtype=np.float32)
+    if window == 1 or len(x) == 0:
+        return x
+    csum = np.concatenate([np.zeros((1, x.shape[1]), np.float64), np.cumsum(x, axis=0, dtype=np.float64)])
+    start = np.arange(len(x)) - window // 2
+    lo, hi = np.maximum(start, 0), np.minimum(start + window, len(x))
+    return ((csum[hi] - csum[lo]) / (hi - lo)[:, None]).astype(np.float32)
 
 
 def match_dim(bins: int) -> int:

@@ -170,6 +170,16 @@ def _(root, request):
     return _train(root, "match_only", "needs match_bins > 0", "--match-only")
 
 
+@case("train_match_window_without_bins")
+def _(root, request):
+    return _train(root, "match_window", "match_window=3 needs match_bins > 0", "--match-window", "3")
+
+
+@case("train_match_window_zero")
+def _(root, request):
+    return _train(root, "match_window", "positive int, got 0", "--match-bins", "4", "--match-window", "0")
+
+
 @case("train_lr_schedule_unknown")
 def _(root, request):
     return _train(root, "lr_schedule", "constant, cosine, got 'linear'", "--lr-schedule", "linear")

@@ -186,3 +186,51 @@ def test_augmentation_adds_training_paths_only_and_leaves_the_world_alone(world_
     again = tmp_path / "again"
     shutil.copytree(world_dir, again)
     assert write_augmentation(again, 5)[0].read_bytes() == aug.read_bytes()  # deterministic in the world's seed
+
+
+def test_reading_with_and_without_vision():
+    """The blind reading keeps turn words and stairs only; the seeing one tells rooms and objects apart too."""
+    from pipeline.demo.language import Segment, reading
+
+    world = {"objects": [{"colour": "red", "type": "table"}, {"colour": "pink", "type": "sofa"}]}
+    base = [Segment("start", 0, "kitchen", -1, "left"), Segment("enter_obj", 2, "bedroom", 0, ""),
+            Segment("turn_obj", 3, "bedroom", 1, "right"), Segment("stairs_up", 4, "stairs", -1, ""),
+            Segment("stop_obj", 5, "bedroom", 1, "")]  # fmt: skip
+    assert reading(world, base, blind=True) == (("start", "left"), ("turn", "right"), ("stairs_up",))
+    assert reading(world, base, blind=False)[1] == ("enter_obj", "bedroom", "red table", "")
+    other_room = [base[0], base[1]._replace(room="office", obj=1), *base[2:]]
+    other_step = [base[0], base[1]._replace(step=1), *base[2:]]  # where a segment falls is not said
+    other_turn = [base[0]._replace(turn="right"), *base[1:]]
+    assert reading(world, other_room, True) == reading(world, base, True) != reading(world, other_turn, True)
+    assert reading(world, other_room, False) != reading(world, base, False) == reading(world, other_step, False)
+
+
+def test_instruction_ceiling_on_a_tiny_world(world_dir):
+    """benchmarks/instruction_ceiling.py: the reference path is always one of its consistent alternatives, and a
+    blind reading never singles out fewer paths than the seeing one (it keeps less of each segment)."""
+    import importlib.util
+
+    script = Path(__file__).parents[1] / "benchmarks" / "instruction_ceiling.py"
+    spec = importlib.util.spec_from_file_location("instruction_ceiling", script)
+    ceiling = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ceiling)
+    houses, world = ceiling.load_world(world_dir)
+    assert world == {"seed": 3, "size": "tiny"}
+    records = json.loads((world_dir / "annotations" / "R2R_val_unseen.json").read_text())
+    for r in records:
+        house = houses[r["scan"]]
+        idx = {v["id"]: i for i, v in enumerate(house.world["viewpoints"])}
+        c = ceiling.episode_ceilings(house, [idx[v] for v in r["path"]], r["heading"])
+        assert 1 <= c["consistent_vision"] <= c["consistent_blind"]
+        assert c["vision"] > 0 and c["vision_prior"] > 0  # the reference itself succeeds and fits the prior
+        path = [idx[v] for v in r["path"]]
+        assert ceiling.departures(house, path, path, r["heading"]) == ("success", -1, "")
+        assert ceiling.departures(house, path, path[:1], r["heading"])[0] in ("stopped early on the path", "success")
+    from pipeline.demo.captions import DemoLabeller
+
+    labeller = DemoLabeller(world_dir)
+    firsts = [ceiling.first_decision(labeller, ep) for ep in labeller.data.episodes("train")[:30]]
+    assert any(unique for unique, _, _ in firsts)
+    for unique, acc, chance in firsts:
+        assert unique == np.isnan(acc) == np.isnan(chance)
+        assert unique or (0.0 <= acc <= 1.0 and 0 < chance <= 0.5)

@@ -15,7 +15,7 @@ from policy.env import NavEnv, expert_action
 from policy.evaluate_policy import score_predictions
 from policy.model import GASAPolicy, PolicyConfig
 from policy.rollout import _end, _panorama, rollout
-from policy.view_text_match import match_features
+from policy.view_text_match import match_features, phrase_means, unit_rows
 
 TINY = PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2)
 SPLITS = ["train", "val_seen", "val_unseen"]
@@ -221,12 +221,14 @@ def test_batched_loss_pass_equals_the_sequential_decisions(world, variant):
     assert all(len(n) == len(r) and (n > 0).all() for n, r in zip(res.log.cand_node, res.log.cand_rows, strict=True))
 
 
-def test_match_features_reach_the_logits_and_vanish_when_blind(world):
-    """match_bins > 0: the logged features are the step's `match_features` (row t of the grid), they change the
-    decision logits (not a dead flag), and a blind environment's are all zero."""
+@pytest.mark.parametrize("window", [1, 3])
+def test_match_features_reach_the_logits_and_vanish_when_blind(world, window):
+    """match_bins > 0: the logged features are the step's `match_features` (row t of the grid) of the instruction
+    read through `phrase_means` of match_window tokens, they change the decision logits (not a dead flag), and a
+    blind environment's are all zero."""
     data, store, _ = world
     torch.manual_seed(0)
-    model = GASAPolicy(dataclasses.replace(TINY, match_bins=4), store.d_model).eval()
+    model = GASAPolicy(dataclasses.replace(TINY, match_bins=4, match_window=window), store.d_model).eval()
     eps = data.episodes("train")[:4]
     env = NavEnv(data, store)
     res = rollout(model, env, eps, "argmax", with_loss=True, bf16=False)
@@ -234,8 +236,10 @@ def test_match_features_reach_the_logits_and_vanish_when_blind(world):
     first = res.log.cand_match[0].reshape(len(res.log.cand_rows[0]), -1, 4)
     assert first[:, 0].any() and not first[:, 1:].any()  # decision 0 of episode 0 fills row 0 only
     views = env.unit_views(res.log.cand_rows[0])
-    want = match_features(views, env.unit_instruction(eps[0]), 0, 4)
-    np.testing.assert_array_equal(res.log.cand_match[0], want)
+    text = unit_rows(phrase_means(store.instruction_latents(eps[0].instr_id), window))
+    np.testing.assert_array_equal(res.log.cand_match[0], match_features(views, text, 0, 4))
+    if window > 1:  # the window changes what is read
+        assert not np.array_equal(res.log.cand_match[0], match_features(views, env.unit_instruction(eps[0]), 0, 4))
     with torch.no_grad():
         model.match_linear.weight.normal_(0.0, 1.0, generator=torch.Generator().manual_seed(1))  # LN: not a scale
     after = rollout(model, NavEnv(data, store), eps, "argmax", with_loss=True, bf16=False).loss.item()

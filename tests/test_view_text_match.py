@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from policy.view_text_match import MATCH_STEPS, match_features, unit_rows
+from policy.view_text_match import MATCH_STEPS, match_features, phrase_means, unit_rows
 
 
 def test_features_are_the_binned_maximum_of_the_contrast_similarity():
@@ -37,3 +37,16 @@ def test_a_lone_candidate_blind_views_and_late_steps():
 def test_bad_arguments_raise():
     with pytest.raises(ValueError, match="bins must be >= 1"):
         match_features(np.zeros((1, 2)), np.zeros((1, 2)), step=0, bins=0)
+
+
+def test_phrase_means_average_the_window_around_each_token():
+    x = np.array([[1.0, 0.0], [3.0, 0.0], [5.0, 2.0], [7.0, 4.0]])
+    np.testing.assert_array_equal(phrase_means(x, 1), x.astype(np.float32))
+    # window 3: rows 0..1, 0..2, 1..3, 2..3 (clipped at both ends)
+    np.testing.assert_allclose(phrase_means(x, 3), [[2, 0], [3, 2 / 3], [5, 2], [6, 3]], rtol=1e-6)
+    # window 2 (even): rows j-1..j, the first alone
+    np.testing.assert_allclose(phrase_means(x, 2), [[1, 0], [2, 0], [4, 1], [6, 3]], rtol=1e-6)
+    np.testing.assert_allclose(phrase_means(x, 9), np.tile(x.mean(0), (4, 1)), rtol=1e-6)  # wider than the text
+    assert phrase_means(np.zeros((0, 2)), 3).shape == (0, 2)
+    with pytest.raises(ValueError, match="window must be >= 1"):
+        phrase_means(x, 0)

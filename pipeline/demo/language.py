@@ -177,3 +177,21 @@ def instructions(world: dict, segs: list[Segment], rng: np.random.Generator, n: 
             text = realise(world, segs, rng, variant)
         out.append(text)
     return out
+
+
+def reading(world: dict, segs: list[Segment], blind: bool) -> tuple:
+    """What a reader of an instruction can check of a path's segments, in order (`benchmarks/instruction_ceiling.py`).
+
+    With vision: each segment as an instruction says it (kind, room type, the named object's colour and type, turn
+    word; not its step: instructions do not count viewpoints). Blind: only what the geometry can confirm: the
+    start's and each turn's word, and stairs up or down; doorways, rooms and objects need the views.
+    """
+    out: list[tuple] = []
+    for s in segs:
+        if not blind:
+            out.append((s.kind, s.room, object_name(world, s.obj) if s.obj >= 0 else "", s.turn))
+        elif s.kind == "start" or s.kind.startswith("turn"):
+            out.append((s.kind.split("_")[0], s.turn))
+        elif s.kind.startswith("stairs"):
+            out.append((s.kind,))
+    return tuple(out)
