@@ -23,7 +23,7 @@ says where those greedy episodes went wrong: success, stopped early on the refer
 departed from it at decision k, and what the reference path does at the node it should have gone to (its next
 segment, or "straight" when that segment starts later).
 
-Third, the first decision of every episode (`first_*`): how often the start's turn word ("turn left", relative to
+And the first decision of every episode (`first_*`): how often the start's turn word ("turn left", relative to
 the start heading) fits the reference's next node alone among the start's candidates, and where it does not, how
 often a *label reader* picks it among the candidates sharing that word: it scores each candidate by how many of
 its view's facts (the room its destination lies in, when another than the current one, or "stair"; the objects the
