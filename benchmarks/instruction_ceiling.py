@@ -135,6 +135,40 @@ def first_decision(labeller, ep) -> tuple[bool, float, float]:
     return False, (1 / len(best) if same.index(target) in best else 0.0), 1 / len(same)
 
 
+def departure_report(source: Path, preds, records: list[dict], houses: dict, index: dict) -> dict:
+    """`departures` of every prediction (R2R leaderboard format) of one of `records`' paths, as percentages of the
+    episodes scored; an InputError names the file and the record when a prediction is not of this split's world."""
+    from pipeline.errors import InputError
+
+    by_path = {r["path_id"]: r for r in records}
+    outcome, nxt, at = Counter(), Counter(), Counter()
+    if not isinstance(preds, list):
+        raise InputError(source, "expected a list of predictions ({instr_id, trajectory}), as `evaluate` writes")
+    for k, pr in enumerate(preds):
+        try:
+            r = by_path.get(int(str(pr["instr_id"]).split("_")[0]))
+            if r is None:  # a path past --limit
+                continue
+            idx = index[r["scan"]]
+            traj = [idx[x[0]] for x in pr["trajectory"]]
+        except (KeyError, TypeError, ValueError, IndexError) as e:
+            raise InputError(source, f"expected an instr_id of this split and a trajectory of its house's "
+                                     f"viewpoints, got {e!r}", record=f"prediction {k}") from None  # fmt: skip
+        traj = [v for i, v in enumerate(traj) if i == 0 or v != traj[i - 1]]  # turns in place repeat a node
+        o, step, what = departures(houses[r["scan"]], [idx[v] for v in r["path"]], traj, r["heading"])
+        outcome[o] += 1
+        if o == "departed":
+            nxt[what] += 1
+            at[step] += 1
+    n = sum(outcome.values())
+
+    def pct(c: Counter) -> dict:
+        return {key: round(100 * v / max(n, 1), 1) for key, v in c.most_common()}
+
+    return {"episodes": n, "outcomes_pct": pct(outcome), "departed_before_pct": pct(nxt),
+            "departed_at_decision_pct": dict(sorted(pct(at).items()))}  # fmt: skip
+
+
 def main() -> None:
     from pipeline.demo.captions import DemoLabeller
     from pipeline.errors import InputError
@@ -145,6 +179,9 @@ def main() -> None:
     p.add_argument("--predictions", type=Path, help="greedy predictions of this split (`evaluate --output`)")
     p.add_argument("--limit", type=int, default=0, help="first N paths (0: all)")
     args = p.parse_args()
+    if args.limit < 0:
+        print(f"error: --limit expects >= 0, got {args.limit}", file=sys.stderr)
+        sys.exit(2)
     t0 = time.perf_counter()
     try:
         houses, world = load_world(args.data_dir)
@@ -174,25 +211,12 @@ def main() -> None:
         out |= {"first_turn_word_unique_pct": round(100 * float(firsts[:, 0].mean()), 1),
                 "first_label_reader_pct": round(100 * float(np.mean(ambiguous[:, 1])), 1) if len(ambiguous) else None,
                 "first_label_chance_pct": round(100 * float(np.mean(ambiguous[:, 2])), 1) if len(ambiguous) else None}  # fmt: skip
-    if preds:
-        by_path = {r["path_id"]: r for r in records}
-        outcome, nxt, at = Counter(), Counter(), Counter()
-        n = 0
-        for pr in preds:
-            r = by_path.get(int(str(pr["instr_id"]).split("_")[0]))
-            if r is None:
-                continue
-            idx = index[r["scan"]]
-            traj = [idx[x[0]] for x in pr["trajectory"]]
-            traj = [v for i, v in enumerate(traj) if i == 0 or v != traj[i - 1]]  # turns in place repeat a node
-            o, k, what = departures(houses[r["scan"]], [idx[v] for v in r["path"]], traj, r["heading"])
-            outcome[o], n = outcome[o] + 1, n + 1
-            if o == "departed":
-                nxt[what] += 1
-                at[k] += 1
-        pct = lambda c: {k: round(100 * v / max(n, 1), 1) for k, v in c.most_common()}  # noqa: E731
-        out |= {"episodes": n, "outcomes_pct": pct(outcome), "departed_before_pct": pct(nxt),
-                "departed_at_decision_pct": dict(sorted(pct(at).items()))}  # fmt: skip
+    if args.predictions:
+        try:
+            out |= departure_report(args.predictions, preds, records, houses, index)
+        except InputError as e:
+            print(f"error: {e}", file=sys.stderr)
+            sys.exit(2)
     print(json.dumps({**out, "seconds": round(time.perf_counter() - t0, 1)}))
 
 

@@ -120,10 +120,10 @@ def main() -> None:
     p.add_argument("--limit", type=int, default=0, help="first N episodes (0: all)")
     p.add_argument("--match-window", type=int, default=1, help="next_node_top1 on means of N tokens (phrase_means)")
     args = p.parse_args()
-    if args.limit < 0 or args.match_window < 1:
-        print(f"error: --limit expects >= 0 and --match-window >= 1, got {args.limit}, {args.match_window}",
-              file=sys.stderr)  # fmt: skip
-        sys.exit(2)
+    for flag, value, low in (("--limit", args.limit, 0), ("--match-window", args.match_window, 1)):
+        if value < low:
+            print(f"error: {flag} expects >= {low}, got {value}", file=sys.stderr)
+            sys.exit(2)
     t0 = time.perf_counter()
     try:
         out = grounding(args.store, args.data_dir, args.split, args.backbone, args.limit, args.match_window)
