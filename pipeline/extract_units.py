@@ -3,7 +3,8 @@
 A unit reads its rows' keys from the store and the instruction texts from `_pending.json`, runs the frozen VLM
 and writes its chunk, then its `done` flag. The model is loaded once per process (`_worker_state`). Units run
 in this process or as tasks of a dask.distributed cluster; both paths call `run_unit`, so the bytes are the
-same (dask workers run torch with one thread each).
+same (dask workers run torch with one thread each). In this process the next view unit's images are loaded on a
+thread while the model runs the current one (`_pipelined`).
 """
 
 from __future__ import annotations
@@ -89,10 +90,23 @@ def _open(ctx: WorkerContext):
     return zarr.open_group(ctx.store, mode="r+", use_consolidated=False)
 
 
-def _view_unit(ctx: WorkerContext, chunk: int) -> int:
+@dataclass
+class ViewInputs:
+    """What a view unit feeds the model: rows lo..hi of the store, as preprocessed pixel batches or ViT features.
+
+    Loading (rendering or reading images, resizing) is the half of a unit that does not need the model, so the
+    in-process path prepares the next unit's inputs on a thread while the model runs this one (`_pipelined`)."""
+
+    chunk: int
+    lo: int
+    hi: int
+    batches: list  # torch pixel batches [b, 3, 224, 224], or numpy ViT feature batches [b, 257, Dv]
+    features: bool  # True: `batches` hold precomputed ViT features
+
+
+def load_view_inputs(ctx: WorkerContext, chunk: int) -> ViewInputs:
     (model, source, data), plan = _worker_state(ctx), _plan(ctx)
-    g = _open(ctx)
-    lat = g["views/latents"]
+    lat = _open(ctx)["views/latents"]
     cs = lat.chunks[0]
     lo = max(chunk * cs, plan["views_before"])
     hi = min((chunk + 1) * cs, lat.shape[0])
@@ -117,17 +131,26 @@ def _view_unit(ctx: WorkerContext, chunk: int) -> int:
         else:
             pixels.extend(batch.pixels[pick])
         k = j
-    out = []
-    for b in range(0, len(keys), ctx.batch_size):
-        if feats:
-            x = np.stack(feats[b : b + ctx.batch_size])
-            out.append(model.view_latents(None, query_text=ctx.query_text, vit_features=x))
-        else:
-            x = model.preprocess(list(pixels[b : b + ctx.batch_size]))
-            out.append(model.view_latents(x, query_text=ctx.query_text))
-    lat[lo:hi] = np.concatenate([o.float().cpu().numpy() for o in out]).astype(np.float16)
-    g["views/done"][chunk] = plan["epoch"]
-    return hi - lo
+    bs = ctx.batch_size
+    if feats:
+        return ViewInputs(chunk, lo, hi, [np.stack(feats[b : b + bs]) for b in range(0, len(feats), bs)], True)
+    return ViewInputs(chunk, lo, hi, [model.preprocess(list(pixels[b : b + bs])) for b in range(0, len(pixels), bs)],
+                      False)  # fmt: skip
+
+
+def write_view_unit(ctx: WorkerContext, inputs: ViewInputs) -> int:
+    """Run the model on a unit's inputs and write its chunk, then its `done` flag."""
+    (model, _, _), plan = _worker_state(ctx), _plan(ctx)
+    g = _open(ctx)
+    if inputs.features:
+        out = [model.view_latents(None, query_text=ctx.query_text, vit_features=x) for x in inputs.batches]
+    else:
+        out = [model.view_latents(x, query_text=ctx.query_text) for x in inputs.batches]
+    g["views/latents"][inputs.lo : inputs.hi] = np.concatenate([o.float().cpu().numpy() for o in out]).astype(
+        np.float16
+    )
+    g["views/done"][inputs.chunk] = plan["epoch"]
+    return inputs.hi - inputs.lo
 
 
 def _token_unit(ctx: WorkerContext, chunk: int) -> int:
@@ -159,9 +182,12 @@ def _token_unit(ctx: WorkerContext, chunk: int) -> int:
     return 0
 
 
-def run_unit(unit, ctx: WorkerContext) -> int:
-    """Compute and write one unit; returns the number of views it wrote (0 for token units)."""
-    return _view_unit(ctx, unit.chunk) if unit.kind == "views" else _token_unit(ctx, unit.chunk)
+def run_unit(unit, ctx: WorkerContext, inputs: ViewInputs | None = None) -> int:
+    """Compute and write one unit; returns the number of views it wrote (0 for token units). A view unit's
+    inputs may come already loaded (`_pipelined`), else they are loaded here."""
+    if unit.kind != "views":
+        return _token_unit(ctx, unit.chunk)
+    return write_view_unit(ctx, inputs if inputs is not None else load_view_inputs(ctx, unit.chunk))
 
 
 def _dask_unit(unit, ctx: WorkerContext) -> int:
@@ -195,8 +221,8 @@ def run_units(units, ctx: WorkerContext, *, workers: int, scheduler: str | None,
             bar.update(task, advance=1, rate=f"{done_views / max(time.perf_counter() - t0, 1e-9):.0f} views/s")
 
         if workers == 0 and scheduler is None:
-            for u in units:
-                tick(run_unit(u, ctx))
+            for n_views in _pipelined(units, ctx):
+                tick(n_views)
             return
         from dask.distributed import Client, LocalCluster, as_completed
 
@@ -213,3 +239,36 @@ def run_units(units, ctx: WorkerContext, *, workers: int, scheduler: str | None,
         finally:
             if cluster is not None:
                 cluster.close()
+
+
+def _pipelined(units, ctx: WorkerContext):
+    """Run units in this process, loading the next view unit's inputs on a thread while the model runs this one.
+
+    Why: loading is most of a demo unit. On the 2-core AVX2 machine, val_unseen of the default demo world
+    (1,320 views) spent 15.5 s rendering and resizing and 8-10 s in the model, one after the other (28 s). With
+    one loader thread and the model on the other cores it takes 17-18 s; the demo's three splits, 138 s -> 107 s.
+    The model gets one thread less than torch's default while the loader runs: sharing both cores with it was
+    slower (24 s), and so were two loader threads (21 s: the renderer holds the GIL between its numpy kernels).
+    The bytes written are the same: each unit's inputs and model calls are unchanged (tested). Yields the views
+    written per unit.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    import torch
+
+    views = [u for u in units if u.kind == "views"]
+    _worker_state(ctx)  # load the model here, not in two threads at once
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, threads - 1) if views else threads)
+    try:
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="load-views") as pool:
+            ahead = pool.submit(load_view_inputs, ctx, views[0].chunk) if views else None
+            for u in units:  # token units need no loading: they run while the first view unit loads
+                if u.kind != "views":
+                    yield run_unit(u, ctx)
+            for i in range(len(views)):
+                inputs = ahead.result()
+                ahead = pool.submit(load_view_inputs, ctx, views[i + 1].chunk) if i + 1 < len(views) else None
+                yield run_unit(views[i], ctx, inputs)
+    finally:
+        torch.set_num_threads(threads)

@@ -18,8 +18,11 @@ from pipeline.datadir import DataDir
 from pipeline.errors import InputError
 from pipeline.graph import NavGraph
 from pipeline.store import LatentStore
+from policy.byte_cache import ByteCache
 from policy.graph_map import GraphMap
 from policy.view_text_match import phrase_means, unit_rows
+
+UNIT_CACHE_BYTES = 256 << 20  # per cache of NavEnv: the views' and the instructions' unit vectors
 
 
 @dataclass
@@ -45,13 +48,16 @@ class EpisodeState:
 class NavEnv:
     """Episodes of one data dir read through one latent store; `blind` zeroes every view latent."""
 
-    def __init__(self, data: DataDir, store: LatentStore, *, blind: bool = False) -> None:
+    def __init__(self, data: DataDir, store: LatentStore, *, blind: bool = False,
+                 cache_bytes: int = UNIT_CACHE_BYTES) -> None:  # fmt: skip
         self.data = data
         self.store = store
         self.blind = blind
         self._cands: dict[tuple[str, str], tuple[list[Candidate], np.ndarray]] = {}
-        self._unit_views: dict[int, np.ndarray] = {}  # store row -> [d] unit pooled view latent (match features)
-        self._unit_text: dict[tuple[str, int], np.ndarray] = {}  # (instr_id, window) -> [L, d] unit latents
+        # the match features' unit vectors, bounded (`policy.byte_cache`: 318 MB of views and 6.9 GB of R2R train
+        # instructions at XL width otherwise): store row -> [d]; (instr_id, window) -> [L, d]
+        self._unit_views = ByteCache(cache_bytes)
+        self._unit_text = ByteCache(cache_bytes)
 
     def candidates(self, scan: str, vp: str) -> tuple[list[Candidate], np.ndarray]:
         """The candidates of a viewpoint and the store rows of their views ([C] int64)."""
@@ -86,22 +92,25 @@ class NavEnv:
     def unit_views(self, rows: np.ndarray) -> np.ndarray:
         """[n, d] float32 unit vectors of the views' latents pooled over their 32 tokens (zeros when blind),
         cached per store row: the view side of `policy.view_text_match`."""
-        missing = sorted({int(r) for r in rows} - self._unit_views.keys())
-        if missing:
-            pooled = unit_rows(self.view_latents(np.asarray(missing)).astype(np.float32).mean(axis=1))
-            self._unit_views.update(zip(missing, pooled, strict=True))
         if not len(rows):
             return np.zeros((0, self.store.d_model), dtype=np.float32)
-        return np.stack([self._unit_views[int(r)] for r in rows])
+        keys = [int(r) for r in rows]
+        missing = sorted({r for r in keys if r not in self._unit_views})
+        fresh = {}
+        if missing:
+            pooled = unit_rows(self.view_latents(np.asarray(missing)).astype(np.float32).mean(axis=1))
+            fresh = dict(zip(missing, pooled, strict=True))
+        out = np.stack([fresh[r] if r in fresh else self._unit_views.lookup(r) for r in keys])
+        for r, v in fresh.items():
+            self._unit_views.put(r, v)
+        return out
 
     def unit_instruction(self, ep: Episode, window: int = 1) -> np.ndarray:
         """[L, d] float32 unit vectors of the instruction's token latents, each first averaged with its neighbours
         over `window` tokens (`policy.view_text_match.phrase_means`), cached per instruction."""
-        hit = self._unit_text.get((ep.instr_id, window))
-        if hit is None:
-            tokens = phrase_means(self.store.instruction_latents(ep.instr_id), window)
-            hit = self._unit_text[(ep.instr_id, window)] = unit_rows(tokens)
-        return hit
+        return self._unit_text.get(
+            (ep.instr_id, window), lambda: unit_rows(phrase_means(self.store.instruction_latents(ep.instr_id), window))
+        )
 
     def move(self, st: EpisodeState, target: str) -> None:
         """Walk to `target` along the partial-graph shortest path, recording every hop; after each hop face the

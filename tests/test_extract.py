@@ -11,6 +11,7 @@ import torch
 from conftest import write_feature_world
 
 from pipeline import extract_units
+from pipeline import store as store_module
 from pipeline.candidates import viewpoint_candidates
 from pipeline.datadir import DataDir
 from pipeline.errors import InputError
@@ -112,15 +113,17 @@ def test_pending_store_is_refused_then_resumed_bit_identical(store, world, tiny_
     path = tmp_path / "crashed.zarr"
     real, calls = extract_units.run_unit, []
 
-    def dying(unit, ctx):
+    def dying(unit, ctx, *inputs):
         if len(calls) == 1:
             raise KeyboardInterrupt("killed")
         calls.append(unit)
-        return real(unit, ctx)
+        return real(unit, ctx, *inputs)
 
     monkeypatch.setattr(extract_units, "run_unit", dying)
+    threads = torch.get_num_threads()
     with pytest.raises(KeyboardInterrupt):
         run_extract(_cfg(world, path, tiny_backbone, "train", batch_size=4))
+    assert torch.get_num_threads() == threads  # the loader's core is given back to torch
     with pytest.raises(InputError, match="interrupted"):
         LatentStore(path)
     monkeypatch.setattr(extract_units, "run_unit", real)
@@ -139,3 +142,24 @@ def test_dask_cluster_writes_the_same_store(store, world, tiny_backbone, tmp_pat
     a, b = LatentStore(path), LatentStore(store)
     np.testing.assert_array_equal(a.view_latents(np.arange(a.n_views)), b.view_latents(np.arange(b.n_views)))
     assert _tree(path) == _tree(store)
+
+
+def test_rendered_views_loaded_ahead_are_the_sequential_bytes(tiny_world, tiny_backbone, tmp_path, monkeypatch):
+    """The in-process run renders the next unit on a thread while the model runs this one (`_pipelined`); the
+    store is the one a plain unit-after-unit loop writes, and torch gets its threads back."""
+    monkeypatch.setattr(store_module, "CHUNK_BYTES", 32 * 128 * 2 * 24)  # 24 views per chunk: several units
+    cfg = {"data_dir": tiny_world, "backbone_path": tiny_backbone, "dtype": "fp32", "images": "demo", "batch_size": 8}
+    threads = torch.get_num_threads()
+    ahead = run_extract(ExtractConfig(split="val_unseen", store=tmp_path / "ahead.zarr", **cfg))
+    assert torch.get_num_threads() == threads
+    loaded = []
+
+    def one_by_one(units, ctx):  # the loop before `_pipelined`
+        for u in units:
+            loaded.append(u.kind)
+            yield extract_units.run_unit(u, ctx)
+
+    monkeypatch.setattr(extract_units, "_pipelined", one_by_one)
+    plain = run_extract(ExtractConfig(split="val_unseen", store=tmp_path / "plain.zarr", **cfg))
+    assert loaded.count("views") > 1 and ahead.units == plain.units == len(loaded)
+    assert _tree(tmp_path / "ahead.zarr") == _tree(tmp_path / "plain.zarr")

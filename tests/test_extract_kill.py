@@ -43,8 +43,8 @@ if mode == "run_units":  # plan written and arrays resized, no unit run
     eu.run_units = lambda *a, **k: die()
 elif mode == "after_units":  # k whole units (chunk + flag) written
     real, done = eu.run_unit, [0]
-    def run_unit(unit, ctx):
-        n = real(unit, ctx)
+    def run_unit(unit, ctx, *inputs):
+        n = real(unit, ctx, *inputs)
         done[0] += 1
         if done[0] >= int(arg):
             die()
@@ -61,9 +61,9 @@ elif mode == "flag_write":  # a chunk written, its done flag not yet
 elif mode == "timer":  # at a fixed time into the first unit: anywhere inside the forward passes or the write
     import time
     real, real_finalize = eu.run_unit, ex._finalize
-    def run_unit(unit, ctx):
+    def run_unit(unit, ctx, *inputs):
         threading.Timer(float(arg), die).start()
-        return real(unit, ctx)
+        return real(unit, ctx, *inputs)
     def finalize(*a, **k):  # a fast machine may finish every unit first: the kill must still land before finalize
         time.sleep(60)
         return real_finalize(*a, **k)

@@ -334,3 +334,38 @@ def test_predict_keeps_the_episode_order_and_each_episode_is_its_own(tiny_world,
     assert [p["instr_id"] for p in preds] == [ep.instr_id for ep in eps]
     alone = [predict(model, env, [ep], batch_size=1, bf16=False)[0] for ep in eps]
     assert preds == alone
+
+
+def test_a_bounded_unit_cache_changes_no_feature(world):
+    """NavEnv's unit-vector caches are bounded in bytes (`policy.byte_cache`); with a budget of one view row, the
+    rollout's match features are those of the unbounded-enough default, and the caches stay within budget."""
+    data, store, _ = world
+    torch.manual_seed(0)
+    model = GASAPolicy(dataclasses.replace(TINY, match_bins=4, match_window=3), store.d_model).eval()
+    eps = data.episodes("train")[:4]
+    ref = rollout(model, NavEnv(data, store), eps, "argmax", with_loss=True, bf16=False)
+    small = NavEnv(data, store, cache_bytes=store.d_model * 4)  # one [d] float32 row, no instruction
+    res = rollout(model, small, eps, "argmax", with_loss=True, bf16=False)
+    assert len(res.log.cand_match) == len(ref.log.cand_match)
+    for a, b in zip(res.log.cand_match, ref.log.cand_match, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert res.loss.item() == ref.loss.item()
+    assert small._unit_views.nbytes <= store.d_model * 4 and len(small._unit_text) == 0
+
+
+def test_byte_cache_evicts_the_least_recently_used():
+    from policy.byte_cache import ByteCache
+
+    c = ByteCache(max_bytes=3 * 8)  # three float64 scalars
+    for k in "abc":
+        c.put(k, np.full(1, ord(k), dtype=np.float64))
+    assert c.lookup("a")[0] == ord("a")  # "a" is now the most recent; "b" the least
+    c.put("d", np.zeros(1))
+    assert "b" not in c and {"a", "c", "d"} <= {k for k in "abcd" if k in c} and c.nbytes == 24
+    made = []
+    assert c.get("e", lambda: made.append(1) or np.ones(2))[1] == 1.0 and "c" not in c and "a" not in c
+    assert c.get("e", lambda: made.append(1) or np.ones(2)).shape == (2,) and made == [1]  # a hit: not made again
+    big = c.get("huge", lambda: np.zeros(10))  # larger than the budget: returned, not kept
+    assert big.shape == (10,) and "huge" not in c and c.nbytes == 24
+    with pytest.raises(ValueError, match="max_bytes"):
+        ByteCache(-1)
