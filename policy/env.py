@@ -99,7 +99,7 @@ class NavEnv:
         fresh = {}
         if missing:
             pooled = unit_rows(self.view_latents(np.asarray(missing)).astype(np.float32).mean(axis=1))
-            fresh = dict(zip(missing, pooled, strict=True))
+            fresh = {r: v.copy() for r, v in zip(missing, pooled, strict=True)}  # own rows: nbytes is what is kept
         out = np.stack([fresh[r] if r in fresh else self._unit_views.lookup(r) for r in keys])
         for r, v in fresh.items():
             self._unit_views.put(r, v)
