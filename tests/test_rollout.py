@@ -361,7 +361,7 @@ def test_byte_cache_evicts_the_least_recently_used():
         c.put(k, np.full(1, ord(k), dtype=np.float64))
     assert c.lookup("a")[0] == ord("a")  # "a" is now the most recent; "b" the least
     c.put("d", np.zeros(1))
-    assert "b" not in c and {"a", "c", "d"} <= {k for k in "abcd" if k in c} and c.nbytes == 24
+    assert "b" not in c and all(k in c for k in "acd") and c.nbytes == 24
     made = []
     assert c.get("e", lambda: made.append(1) or np.ones(2))[1] == 1.0 and "c" not in c and "a" not in c
     assert c.get("e", lambda: made.append(1) or np.ones(2)).shape == (2,) and made == [1]  # a hit: not made again
