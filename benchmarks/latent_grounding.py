@@ -57,14 +57,14 @@ def step_scores(view: np.ndarray, tokens: np.ndarray, words: list[str], target: 
     return bool(is_target[int(sim.argmax())]), float(is_target.mean())
 
 
-def next_node_hit(views: np.ndarray, tokens: np.ndarray, step: int, mean_steps: float, target: int,
-                  phrase_window: int = 1) -> bool:  # fmt: skip
-    """Is the candidate with the best windowed contrast similarity (see the module docstring) the target?"""
-    from policy.view_text_match import contrast_similarity, phrase_means, unit_rows
+def next_node_hit(views: np.ndarray, text: np.ndarray, step: int, mean_steps: float, target: int) -> bool:
+    """Is the candidate with the best windowed contrast similarity (see the module docstring) the target?
 
-    text = unit_rows(phrase_means(tokens, phrase_window))
+    text: [L, D] unit instruction latents, `unit_rows(phrase_means(tokens, window))`, computed once per episode."""
+    from policy.view_text_match import contrast_similarity, unit_rows
+
     sim = contrast_similarity(unit_rows(views.astype(np.float32).mean(1)), text)  # [C, L]
-    length = len(tokens)
+    length = len(text)
     centre = (step + 1) / mean_steps * length
     window = np.exp(-0.5 * ((np.arange(length) - centre) / (0.25 * length)) ** 2)
     return int((sim * window).max(axis=1).argmax()) == target
@@ -76,6 +76,7 @@ def grounding(store_path: Path, data_dir: Path, split: str, backbone: str, limit
     from pipeline.errors import InputError
     from pipeline.store import LatentStore
     from pipeline.vlm import FrozenVLM, resolve_backbone
+    from policy.view_text_match import phrase_means, unit_rows
 
     store = LatentStore(store_path)
     store.require_split(split)
@@ -92,12 +93,13 @@ def grounding(store_path: Path, data_dir: Path, split: str, backbone: str, limit
             raise InputError(store_path, f"{ep.instr_id}: {len(tokens)} latent tokens, the {backbone} tokenizer gives "
                                          f"{len(tids)} (a store of another tokenizer?)")  # fmt: skip
         words = token_words(vlm.tokenizer.convert_ids_to_tokens(tids))
+        text = unit_rows(phrase_means(tokens, phrase_window))
         graph = labeller.data.graph(ep.scan)
         for t, (a, b) in enumerate(zip(ep.path[:-1], ep.path[1:], strict=True)):
             cands = viewpoint_candidates(graph, a)
             views = store.view_latents([store.view_row[(ep.scan, a, c.view_index)] for c in cands])
             target_index = next(i for i, c in enumerate(cands) if c.viewpoint == b)
-            next_hits += next_node_hit(views, tokens, t, mean_steps, target_index, phrase_window)
+            next_hits += next_node_hit(views, text, t, mean_steps, target_index)
             next_chance += 1 / len(cands)
             view = views[target_index]
             target = {w for phrase in labeller.target_words(ep.scan, a, b) for w in phrase.split() if w != "room"}
