@@ -47,6 +47,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks.checkpoint_cli import fail  # noqa: E402
+
 SUCCESS_M = 3.0  # R2R's success radius
 
 
@@ -180,8 +182,7 @@ def main() -> None:
     p.add_argument("--limit", type=int, default=0, help="first N paths (0: all)")
     args = p.parse_args()
     if args.limit < 0:
-        print(f"error: --limit expects >= 0, got {args.limit}", file=sys.stderr)
-        sys.exit(2)
+        fail(f"--limit expects >= 0, got {args.limit}")
     t0 = time.perf_counter()
     try:
         houses, world = load_world(args.data_dir)
@@ -191,8 +192,7 @@ def main() -> None:
         records = json.loads(ann.read_text())[: args.limit or None]
         preds = json.loads(args.predictions.read_text()) if args.predictions else []
     except (InputError, OSError, json.JSONDecodeError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+        fail(e)
     index = {scan: {v["id"]: i for i, v in enumerate(h.world["viewpoints"])} for scan, h in houses.items()}
     per_path = []
     for r in records:
@@ -215,8 +215,7 @@ def main() -> None:
         try:
             out |= departure_report(args.predictions, preds, records, houses, index)
         except InputError as e:
-            print(f"error: {e}", file=sys.stderr)
-            sys.exit(2)
+            fail(e)
     print(json.dumps({**out, "seconds": round(time.perf_counter() - t0, 1)}))
 
 

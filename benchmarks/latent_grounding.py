@@ -32,6 +32,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks.checkpoint_cli import fail  # noqa: E402
+
 
 def token_words(tokens: list[str]) -> list[str]:
     """The whole word each (byte-level BPE) token belongs to, lower case: ["Ġp", "ink"] -> ["pink", "pink"]."""
@@ -124,14 +126,12 @@ def main() -> None:
     args = p.parse_args()
     for flag, value, low in (("--limit", args.limit, 0), ("--match-window", args.match_window, 1)):
         if value < low:
-            print(f"error: {flag} expects >= {low}, got {value}", file=sys.stderr)
-            sys.exit(2)
+            fail(f"{flag} expects >= {low}, got {value}")
     t0 = time.perf_counter()
     try:
         out = grounding(args.store, args.data_dir, args.split, args.backbone, args.limit, args.match_window)
     except InputError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+        fail(e)
     print(json.dumps({**out, "seconds": round(time.perf_counter() - t0, 1)}))
 
 

@@ -35,6 +35,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from benchmarks.checkpoint_cli import fail  # noqa: E402
+
 
 class FactSpace:
     """Fixed random N(0, 1) embeddings by name ("colour:pink", "word:turn", ...), drawn on first use from one
@@ -163,8 +165,7 @@ def main() -> None:
         vocab = write_oracle_store(args.store, args.data_dir, args.out, tmp, args.seed, args.text)
     except InputError as e:  # one line, exit 2, no half-written copy left behind
         shutil.rmtree(tmp, ignore_errors=True)
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+        fail(e)
     print(json.dumps({"facts_vocab": vocab, "seconds": round(time.perf_counter() - t0, 1), "out": str(args.out)}))
 
 
