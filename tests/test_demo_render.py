@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pipeline.demo import DemoRenderer, generate_world
-from pipeline.demo.geometry import build_scene, cast
+from pipeline.demo.geometry import _object_visible, build_scene, cast, object_visible
 from pipeline.images import RendererSource
 
 
@@ -74,3 +74,20 @@ def test_looking_at_an_object_shows_its_colour(world_dir):
                 checked += 1
                 break
     assert checked >= 5
+
+
+def test_object_visible_memo_answers_as_the_ray_cast(world_dir):
+    scan = _scan(world_dir)
+    world = json.loads((world_dir / "world" / f"{scan}.json").read_text())
+    scene = build_scene(world)
+    answers = []
+    for vp in world["viewpoints"][:6]:
+        eye = np.array(vp["position"])
+        for obj in world["objects"]:
+            for heading in (0.0, 1.6, 3.1, 4.7):
+                direct = _object_visible(scene, world, eye, heading, obj["id"], np.radians(60), 9.0)
+                assert object_visible(scene, world, eye, heading, obj["id"]) == direct
+                assert object_visible(scene, world, eye, heading, obj["id"]) == direct  # from the memo
+                answers.append(direct)
+    assert len(scene.visible_memo) == len(answers)  # one entry per distinct question
+    assert any(answers) and not all(answers)

@@ -9,7 +9,7 @@ test both use it, so instructions only name what the views show.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -36,6 +36,9 @@ class Scene:
     patch_room: np.ndarray
     box_room: np.ndarray
     cyl_room: np.ndarray
+    # object_visible's answers for this scene: the instruction generator and the stage-1 reasoning records ask
+    # the same (eye, heading, object) again and again (59% of 87k calls on the default world; ~15 s of its build)
+    visible_memo: dict = field(default_factory=dict, compare=False, repr=False)
 
     def select(self, kx: np.ndarray, ky: np.ndarray, kp: np.ndarray, kb: np.ndarray, kc: np.ndarray) -> Scene:
         """The primitives picked by one boolean mask per group."""
@@ -277,7 +280,19 @@ def cast(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray
 
 def object_visible(scene: Scene, world: dict, eye: np.ndarray, heading_rad: float, obj_id: int,
                    half_fov_rad: float = np.radians(60), max_dist_m: float = 9.0) -> bool:  # fmt: skip
-    """True when rays from `eye` to a few points of the object hit it first, within the horizontal fov."""
+    """True when rays from `eye` to a few points of the object hit it first, within the horizontal fov.
+    Memoised per scene (`Scene.visible_memo`); the scene and `world` must not change after the first call."""
+    eye_arr = np.asarray(eye)
+    key = (eye_arr.dtype.str, eye_arr.tobytes(), float(heading_rad), obj_id, float(half_fov_rad), float(max_dist_m))
+    hit = scene.visible_memo.get(key)
+    if hit is None:
+        hit = scene.visible_memo[key] = _object_visible(scene, world, eye_arr, heading_rad, obj_id, half_fov_rad,
+                                                        max_dist_m)  # fmt: skip
+    return hit
+
+
+def _object_visible(scene: Scene, world: dict, eye: np.ndarray, heading_rad: float, obj_id: int,
+                    half_fov_rad: float, max_dist_m: float) -> bool:  # fmt: skip
     obj = world["objects"][obj_id]
     c, s = np.asarray(obj["center"], dtype=np.float64), np.asarray(obj["size"], dtype=np.float64)
     offsets = np.array([[0, 0, 0], [0.3, 0, 0], [-0.3, 0, 0], [0, 0.3, 0], [0, -0.3, 0], [0, 0, 0.3]])
