@@ -212,8 +212,8 @@ class GASAPolicy(nn.Module):
             empty = latents.new_zeros(0, b, heads, length, h // heads)
             return InstructionMemory(empty, empty, bias)
         kv = self.instr_kv(latents).view(b, length, x_layers, 2, heads, h // heads)
-        kv = kv.permute(3, 2, 0, 4, 1, 5).contiguous()  # [2, X, B, h, L, dh]
-        return InstructionMemory(kv[0], kv[1], bias)
+        keys, values = kv.permute(3, 2, 0, 4, 1, 5).contiguous().unbind(0)  # [2, X, B, h, L, dh] (see SelfAttention)
+        return InstructionMemory(keys, values, bias)
 
     def encode_panorama(self, pano: PanoramaBatch) -> Tensor:
         """Current candidates -> [B, C, H] embeddings (zero for padded candidates)."""
@@ -265,15 +265,17 @@ class GASAPolicy(nn.Module):
         episode_packing = packing.regroup(memory.bias.shape[0]) if packing is not None else None
         x = packed(x, packing)
         n_global = self.cfg.n_graph_layers
+        # per-layer memories by one unbind each (an index per layer zero-fills a full [X, ...] gradient per layer)
+        layer_kv = list(zip(memory.keys.unbind(0), memory.values.unbind(0), strict=True))
         for i, layer in enumerate(self.graph_layers):
-            kv = (memory.keys[i], memory.values[i]) if self.cfg.cross_attention else None
+            kv = layer_kv[i] if self.cfg.cross_attention else None
             x = layer(x, kv, memory.bias, self_bias, packing, episode_packing)
         logits = self.head(x).float()  # [B, N], or [T] packed
         if packing is not None:
             logits = packing.pad(logits[:, None]).squeeze(-1)  # padding logits 0, masked below
         if local is not None:
             x = padded(x, packing)
-            logits = self._fuse_local(logits, x[:, 0], graph, memory, local, n_global)
+            logits = self._fuse_local(logits, x[:, 0], graph, memory.bias, local, layer_kv[n_global:])
         return logits.masked_fill(~graph.action_mask, float("-inf"))
 
     def _fuse_local(
@@ -281,9 +283,9 @@ class GASAPolicy(nn.Module):
         global_logits: Tensor,
         global_stop: Tensor,
         graph: GraphBatch,
-        memory: InstructionMemory,
+        instr_bias: Tensor,
         local: LocalBatch,
-        first_layer: int,
+        local_kv: list[tuple[Tensor, Tensor]],
     ) -> Tensor:
         """DUET `forward_navigation_per_step` fusion, vectorised: [B, N] fused logits.
 
@@ -297,8 +299,8 @@ class GASAPolicy(nn.Module):
         tokens = torch.cat([cand.new_zeros(b, 1, h), cand], dim=1)  # [B, 1+C, H]
         token_mask = torch.cat([cand_mask.new_ones(b, 1), cand_mask], dim=1)  # [B, 1+C]
         bias = key_padding_bias(token_mask)
-        for j, layer in enumerate(self.local_layers):
-            tokens = layer(tokens, (memory.keys[first_layer + j], memory.values[first_layer + j]), memory.bias, bias)
+        for layer, kv in zip(self.local_layers, local_kv, strict=True):
+            tokens = layer(tokens, kv, instr_bias, bias)
         weight = torch.sigmoid(self.fuse_head(torch.cat([global_stop, tokens[:, 0]], dim=-1)).float())  # [B]
         local_logits = (self.local_head(tokens).float() * (1.0 - weight[:, None])).masked_fill(~token_mask, 0.0)
         cand_logits = local_logits[:, 1:]  # [B, C]
