@@ -1,4 +1,5 @@
-"""The demo renderer: shape, determinism, and a big object seen straight on fills the image centre."""
+"""The demo renderer: shape, determinism, exact culling, the visibility memo, and a big object seen straight on
+fills the image centre."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import pytest
 
 from pipeline.demo import DemoRenderer, generate_world
 from pipeline.demo.geometry import _object_visible, build_scene, cast, object_visible
+from pipeline.demo.render import camera_rays, shade
 from pipeline.images import RendererSource
 
 
@@ -91,3 +93,15 @@ def test_object_visible_memo_answers_as_the_ray_cast(world_dir):
                 answers.append(direct)
     assert len(scene.visible_memo) == len(answers)  # one entry per distinct question
     assert any(answers) and not all(answers)
+
+
+def test_strip_render_equals_one_cast_of_the_viewpoints_rooms(world_dir):
+    r = DemoRenderer(world_dir, scale=1)
+    scan = _scan(world_dir)
+    world, _, eyes = r.world(scan)
+    for vp in world["viewpoints"][:4]:
+        local, _ = r.local_scene(scan, vp["id"])
+        for heading, elevation in ((0.0, 0.0), (2.2, 0.52), (4.4, -0.52), (6.1, 0.3)):
+            t, rgb, _ = cast(local, eyes[vp["id"]], camera_rays(heading, elevation, 64, 48))  # no arc culling
+            full = shade(t, rgb).reshape(48, 64, 3)
+            assert np.array_equal(r.render(scan, vp["id"], heading, elevation, 64, 48), full)

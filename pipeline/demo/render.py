@@ -5,8 +5,11 @@ elevation positive up. Flat colours per room type and object, darkened by face o
 the views carry coarse, colourful layout, which is what a small patch encoder keeps.
 
 Speed: rays are cast on a grid `scale` (default 2) times coarser than the output and pixels repeated; per
-viewpoint the primitives are culled to rooms a few doorways away and to faces that look at the camera, and per
-view to those whose horizontal arc overlaps the view (exact: the culled render equals the full one).
+viewpoint the primitives are culled to rooms within 5 doorways (`nearby_rooms`) and to faces that look at the
+camera, and per vertical strip of a view (4 per view) to those whose horizontal arc overlaps the strip. The face
+and arc culls are exact (pixel for pixel the same render); the room cull is not quite: a room more than 5
+doorways away, seen through a line of open doors, is left out (17 and 8 of 3,072 pixels in 2 of 16 views checked on the
+tiny world, 2026-12-18). It is part of what `RENDER_VERSION` "demo-render-1" names, so it stays.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from pipeline.jsonio import read_json
 
 RENDER_VERSION = "demo-render-1"
 VFOV_RAD = math.radians(60.0)
+STRIPS = 4  # vertical strips per view, each culled to its own horizontal arc
 
 
 def camera_rays(heading_rad: float, elevation_rad: float, width: int, height: int) -> np.ndarray:
@@ -73,7 +77,7 @@ class DemoRenderer:
         return self._worlds[scan]
 
     def local_scene(self, scan: str, viewpoint: str) -> tuple[Scene, list]:
-        """The primitives a camera at the viewpoint can see (rooms two doorways away, front faces), and their
+        """The primitives a camera at the viewpoint can see (rooms 5 doorways away, front faces), and their
         horizontal arcs seen from it (`Scene.spans`)."""
         key = (scan, viewpoint)
         if key not in self._local:
@@ -98,14 +102,21 @@ class DemoRenderer:
         eye = self.world(scan)[2][viewpoint]
         s = self.scale
         w, h = -(-width // s), -(-height // s)
-        rays = camera_rays(heading_rad, elevation_rad, w, h)  # [h * w, 3]
-        edge = rays.reshape(h, w, 3)[:, [0, -1]].reshape(-1, 3)  # the outermost columns bound the horizontal fov
-        rel = np.arctan2(edge[:, 0], edge[:, 1]) - heading_rad
-        half = float(np.abs((rel + np.pi) % (2 * np.pi) - np.pi).max()) + 0.02
+        rays = camera_rays(heading_rad, elevation_rad, w, h).reshape(h, w, 3)
         local, spans = self.local_scene(scan, viewpoint)
-        scene = local.in_view(spans, heading_rad, half) if half < np.pi / 2 else local
-        t, rgb, _ = cast(scene, eye, rays)
-        img = shade(t, rgb).reshape(h, w, 3)
+        t, rgb = np.empty((h, w), np.float32), np.empty((h, w, 3), np.float32)
+        # vertical strips, each cast against the primitives its own arc overlaps (exact, as the per-view cull: a
+        # ray's hit does not depend on the other rays): 4 strips render ~30% faster than one cast per view
+        cols = np.linspace(0, w, min(STRIPS, w) + 1).round().astype(int)
+        for a, b in zip(cols[:-1], cols[1:], strict=True):
+            edge = rays[:, [a, b - 1]].reshape(-1, 3)  # a strip's outer columns bound its horizontal arc
+            rel = (np.arctan2(edge[:, 0], edge[:, 1]) - heading_rad + np.pi) % (2 * np.pi) - np.pi
+            lo, hi = float(rel.min()), float(rel.max())
+            scene = local if max(-lo, hi) >= np.pi / 2 else local.in_view(spans, heading_rad + (lo + hi) / 2,
+                                                                           (hi - lo) / 2 + 0.02)  # fmt: skip
+            ts, rs, _ = cast(scene, eye, np.ascontiguousarray(rays[:, a:b]).reshape(-1, 3))
+            t[:, a:b], rgb[:, a:b] = ts.reshape(h, b - a), rs.reshape(h, b - a, 3)
+        img = shade(t.reshape(-1), rgb.reshape(-1, 3)).reshape(h, w, 3)
         if s > 1:
             img = np.repeat(np.repeat(img, s, axis=0), s, axis=1)[:height, :width]
         return np.ascontiguousarray(img)
