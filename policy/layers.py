@@ -175,8 +175,8 @@ class SelfAttention(nn.Module):
         b, length, hidden3 = qkv.shape
         # unbind on the [B, L, 3, h, dh] view, not qkv[0], qkv[1], qkv[2] of a permuted one: each index's backward
         # zero-fills a full-size gradient, and a permuted layout needs a copy back before the Linear's backward;
-        # unbind's backward is one stack straight into the Linear's [B, L, 3H] layout (zero fills and copies were
-        # ~15% of a demo training step; the same values, bit for bit)
+        # unbind's backward is one stack straight into the Linear's [B, L, 3H] layout (the same values, bit for
+        # bit; zero fills were ~10% of a profiled demo step's op time, a few % of its wall time)
         q, k, v = (t.transpose(1, 2) for t in qkv.view(b, length, 3, self.heads, hidden3 // (3 * self.heads)).unbind(2))
         p = self.dropout if self.training else 0.0
         return self.out(packed(merge_heads(attend(q, k, v, bias, p, self.kernel)), packing))
