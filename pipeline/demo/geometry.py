@@ -37,7 +37,8 @@ class Scene:
     box_room: np.ndarray
     cyl_room: np.ndarray
     # object_visible's answers for this scene: the instruction generator and the stage-1 reasoning records ask
-    # the same (eye, heading, object) again and again (59% of 87k calls on the default world; its build took 47 s without the memo, 20 s with it)
+    # the same (eye, heading, object) again and again (59% of 87k calls on the default world; its build took 47 s
+    # without the memo, 20 s with it)
     visible_memo: dict = field(default_factory=dict, compare=False, repr=False)
 
     def select(self, kx: np.ndarray, ky: np.ndarray, kp: np.ndarray, kb: np.ndarray, kc: np.ndarray) -> Scene:
