@@ -332,20 +332,24 @@ def test_loss_chunks_fit_the_slot_budget():
     assert loss_chunks(log, 5, max_slots=1) == [(i, i + 1) for i in range(5)]
 
 
-def test_heap_trimmer_trims_only_after_the_rss_has_grown(monkeypatch):
+def test_heap_trimmer_trims_only_when_the_rss_creeps_above_its_level_after_a_trim(monkeypatch):
     import pipeline.memory as memory
 
     rss, trims = [1000], []
     monkeypatch.setattr(memory, "rss_bytes", lambda: rss[0])
     monkeypatch.setattr(memory, "release_free_memory", lambda: trims.append(rss[0]) or True)
     trim = memory.HeapTrimmer(slack=100)
+    assert not trim() and trim.base == 1000  # the first call takes the baseline
     rss[0] = 1100
-    assert not trim() and trims == []  # grown by exactly the slack: no trim
+    assert not trim() and trims == []  # crept by exactly the slack: no trim
     rss[0] = 1101
-    assert trim() and trims == [1101]
-    assert trim.base == 1101  # the new baseline is the RSS after the trim
-    rss[0] = 1150
+    assert trim() and trims == [1101] and trim.base is None
+    rss[0] = 1090  # the iteration after the trim faults its activations back in: that level is the new baseline
+    assert not trim() and trim.base == 1090 and trims == [1101]
+    rss[0] = 1190
     assert not trim() and trims == [1101]
+    rss[0] = 1191
+    assert trim() and trims == [1101, 1191]
 
 
 def test_thread_count_follows_the_config_then_omp_num_threads(monkeypatch):
