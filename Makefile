@@ -10,8 +10,10 @@ DEMO    ?= demo
 $(BIN)/navgpt2: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	# one pip call, torch pinned inside pyproject (an unpinned torch pulls a multi-GB CUDA build)
-	$(BIN)/pip install --quiet -e '.[dev]'
+	# one pip call, torch pinned inside pyproject (an unpinned torch pulls a multi-GB CUDA build); bytecode only
+	# for the modules navgpt2 imports (pipeline/bytecode.py: pip's compile-everything was 49 s of a 69 s install)
+	$(BIN)/pip install --quiet --no-compile -e '.[dev]'
+	$(BIN)/python -m pipeline.bytecode
 	touch $@
 
 setup: $(BIN)/navgpt2
