@@ -7,9 +7,10 @@ large frees, and the heap fragments, so a run's RSS crept up by ~0.25 GB per few
 between-iteration RSS flat at 2.0 GB. But every trim makes the next iteration page-fault its activations back in,
 and the RSS right after a trim is the wrong baseline: the next iteration always grows back past it by a whole
 iteration's activations. Measured from that baseline (the rule until 2026-12-18) the trimmer fired after every
-demo iteration: 96k page faults per iteration, 1.05-1.15 s per BC iteration against 0.85 s without trimming
-(2026-12-18, AMD EPYC, the same loss to the last digit). So `HeapTrimmer` takes its baseline at the first call
-*after* a trim, when the activations are back, and trims only when the RSS creeps `slack` bytes above that.
+demo iteration: 96k page faults per iteration, and in a same-batch A/B an iteration right after a trim took
+1.17 s against 0.96 s (2026-12-18, AMD EPYC; the same loss to the last digit either way). So `HeapTrimmer` takes
+its baseline at the first call *after* a trim, when the activations are back, and trims only when the RSS creeps
+`slack` bytes above that.
 A no-op where the C library is not glibc.
 """
 
