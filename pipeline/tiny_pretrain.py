@@ -87,6 +87,26 @@ class PretrainConfig:
             raise ValueError(f"invalid pre-training settings: {self}")
 
 
+# the options `navgpt2 pretrain-tiny` exposes, with their PretrainConfig fields
+CLI_OPTIONS = (
+    ("--steps", "steps"),
+    ("--world-seed", "world_seed"),
+    ("--seed", "seed"),
+    ("--align-weight", "align_weight"),
+)
+
+
+def recreate_command(cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | Path | None) -> str:
+    """The `navgpt2 pretrain-tiny` command that re-creates this backbone: every CLI option whose value differs from
+    its default is named, so the recipe in navgpt2_backbone.json can be re-run as written."""
+    default = PretrainConfig(bf16=cfg.bf16)
+    parts = [f"navgpt2 pretrain-tiny --out {out_dir}"] + ([f"--eval-data-dir {eval_dir}"] if eval_dir else [])
+    parts += [
+        f"{flag} {getattr(cfg, name):g}" for flag, name in CLI_OPTIONS if getattr(cfg, name) != getattr(default, name)
+    ]
+    return " ".join(parts)
+
+
 def task_text(lab: ViewLabels, task: int) -> tuple[str, str, str]:
     """(Q-former text, LLM prompt, target) of one task on one view."""
     slot = prompts.view_prompt(prompts.NUM_QUERY_TOKENS)
@@ -293,9 +313,7 @@ def pretrain_tiny(cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | Path
         "held_out_after": after,
         "seconds": {"render": round(t_data, 1), "train": round(t_train, 1)},
         "threads": torch.get_num_threads(),
-        "command": f"navgpt2 pretrain-tiny --out {out_dir}"
-        + (f" --eval-data-dir {eval_dir}" if eval_dir else "")
-        + (f" --align-weight {cfg.align_weight:g}" if cfg.align_weight else ""),
+        "command": recreate_command(cfg, out_dir, eval_dir),
     }
     vlm.save(out_dir, extra={"pretrain": summary})
     echo(json.dumps({"held_out_before": before, "held_out_after": after}))

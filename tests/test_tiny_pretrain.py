@@ -130,10 +130,28 @@ def test_shipped_tiny_describes_unseen_houses(tiny_world):
 
 @pytest.mark.slow
 def test_shipped_tiny_aligned_puts_views_and_phrases_in_one_space(tiny_world):
-    """The shipped `tiny-aligned` (`pretrain-tiny --align-weight 1`): on new houses, the fact phrase whose latent is
-    nearest a view's is one of its facts far above chance; the caption-only `tiny` is near chance."""
+    """The shipped `tiny-aligned` and `tiny-aligned-1800` (`pretrain-tiny --align-weight 1`, 600 and 1,800 steps):
+    on new houses, the fact phrase whose latent is nearest a view's is one of its facts far above chance; the
+    caption-only `tiny` is near chance."""
     from pipeline.tiny_pretrain import fact_retrieval
 
-    scores = _shipped_scores(tiny_world, ("tiny-aligned", "tiny"), fact_retrieval)
+    scores = _shipped_scores(tiny_world, ("tiny-aligned", "tiny-aligned-1800", "tiny"), fact_retrieval)
     assert scores["tiny-aligned"]["fact_top1"] >= 50.0, scores
+    assert scores["tiny-aligned-1800"]["fact_top1"] >= 50.0, scores
     assert scores["tiny"]["fact_top1"] <= 20.0, scores
+
+
+def test_recreate_command_names_every_non_default_option():
+    """The recipe's command re-creates the backbone as written: a 1,800-step aligned run must say --steps 1800."""
+    from typer.testing import CliRunner
+
+    from cli import app
+    from pipeline.tiny_pretrain import CLI_OPTIONS, PretrainConfig, recreate_command
+
+    assert recreate_command(PretrainConfig(), "w", "demo") == "navgpt2 pretrain-tiny --out w --eval-data-dir demo"
+    cfg = PretrainConfig(steps=1800, seed=3, world_seed=7, align_weight=0.5)
+    assert recreate_command(cfg, "w", None) == (
+        "navgpt2 pretrain-tiny --out w --steps 1800 --world-seed 7 --seed 3 --align-weight 0.5"
+    )
+    help_text = CliRunner().invoke(app, ["pretrain-tiny", "--help"], terminal_width=200).output
+    assert all(flag in help_text for flag, _ in CLI_OPTIONS), help_text
