@@ -101,9 +101,10 @@ def recreate_command(cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | P
     its default is named, so the recipe in navgpt2_backbone.json can be re-run as written."""
     default = PretrainConfig(bf16=cfg.bf16)
     parts = [f"navgpt2 pretrain-tiny --out {out_dir}"] + ([f"--eval-data-dir {eval_dir}"] if eval_dir else [])
-    parts += [
-        f"{flag} {getattr(cfg, name):g}" for flag, name in CLI_OPTIONS if getattr(cfg, name) != getattr(default, name)
-    ]
+    for flag, name in CLI_OPTIONS:
+        value = getattr(cfg, name)
+        if value != getattr(default, name):  # ints as written (1000000, not 1e+06), floats shortest (1, 0.5)
+            parts.append(f"{flag} {value:g}" if isinstance(value, float) else f"{flag} {value}")
     return " ".join(parts)
 
 

@@ -153,5 +153,8 @@ def test_recreate_command_names_every_non_default_option():
     assert recreate_command(cfg, "w", None) == (
         "navgpt2 pretrain-tiny --out w --steps 1800 --world-seed 7 --seed 3 --align-weight 0.5"
     )
+    assert recreate_command(PretrainConfig(steps=1_000_000, align_weight=1.0), "w", None) == (
+        "navgpt2 pretrain-tiny --out w --steps 1000000 --align-weight 1"
+    )
     help_text = CliRunner().invoke(app, ["pretrain-tiny", "--help"], terminal_width=200).output
     assert all(flag in help_text for flag, _ in CLI_OPTIONS), help_text
