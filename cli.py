@@ -183,6 +183,10 @@ def train_policy(
         float | None,
         typer.Option(help="override: DAgger's beta, the chance a DAgger decision takes the expert's action"),
     ] = None,
+    expert_cost: Annotated[
+        str | None,
+        typer.Option(help="override: full | walked (DAgger labels: d(cur, v) on the full graph, DUET, or as walked)"),
+    ] = None,
     ablation: Annotated[str | None, typer.Option(help="override: full | no-policy (paper Tab. 5)")] = None,
     dynamic_fusion: Annotated[
         bool, typer.Option(help="add DUET's local branch + dynamic fusion (the official XL run's fusion)")
@@ -215,7 +219,7 @@ def train_policy(
                                 lr_schedule=lr_schedule, lr_decay_start=lr_decay_start, lr_final=lr_final,
                                 mode=mode, bc_warmup=bc_warmup, sap_warmup=sap_warmup, geometry_dropout=geometry_dropout, geometry_ensemble=geometry_ensemble or None, bc_weight=bc_weight, dagger_feedback=dagger_feedback, expert_mix=expert_mix, official_loss=official_loss or None, blind=blind or None,
                                 aug_path=str(aug) if aug else None, init_from=str(init_from) if init_from else None,
-                                train_fraction=train_fraction, seed=seed,
+                                train_fraction=train_fraction, seed=seed, expert_cost=expert_cost,
                                 policy={k: v for k, v in (("ablation", ablation), ("dynamic_fusion", dynamic_fusion or None),
                                                           ("match_bins", match_bins), ("match_only", match_only or None),
                                                           ("match_window", match_window))

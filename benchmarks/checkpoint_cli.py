@@ -1,4 +1,5 @@
-"""The shared command line of the per-checkpoint diagnostics (`greedy_decisions.py`, `vision_only.py`).
+"""The shared command line of the per-checkpoint diagnostics (`greedy_decisions.py`, `vision_only.py`,
+`expert_labels.py`).
 
 `main(doc, report)` parses `CHECKPOINT... [--store] [--data-dir] [--split] [--batch] [--limit]`, calls
 `report(checkpoint, store, data_dir, split, batch, limit) -> dict` per checkpoint and prints one JSON line each

@@ -4,8 +4,8 @@ For each checkpoint, greedy rollouts (as `navgpt2 evaluate`) over a split, repor
 whether the last one was the predicted STOP (else the episode ran out of steps or of unvisited nodes and the agent
 went to the visited node of highest stop probability, the official end rule), and viewpoints moved through per
 decision (a chosen ghost node several hops away is reached along the partial-graph shortest path; the end rule's
-move counts too). README, "BC +
-DAgger from a BC checkpoint", reads BC against BC + DAgger with it.
+move counts too), and where it ends: on the goal itself or elsewhere inside R2R's 3 m success radius.
+docs/experiments.md, "BC + DAgger against BC", reads BC against BC + DAgger with it.
 
 Run: .venv/bin/python benchmarks/greedy_decisions.py --store runs/demo/latents.zarr --data-dir demo \
          RUN_A/best.safetensors RUN_B/best.safetensors
@@ -36,11 +36,12 @@ def decisions_report(checkpoint: Path, store_path: Path, data_dir: Path, split: 
     import torch
 
     from policy.evaluate_policy import open_checkpoint
+    from policy.metrics import SUCCESS_M
     from policy.rollout import rollout
 
     model, meta, _, episodes, env = open_checkpoint(checkpoint, store_path, data_dir, split, limit=limit)
     episodes = sorted(episodes, key=lambda e: e.scan)
-    dec, stop, hops = [], [], []
+    dec, stop, hops, goal_m = [], [], [], []
     with torch.no_grad():
         for k in range(0, len(episodes), batch):
             part = episodes[k : k + batch]
@@ -50,11 +51,15 @@ def decisions_report(checkpoint: Path, store_path: Path, data_dir: Path, split: 
             stop.append(s)
             # viewpoints moved through per decision: the trajectory (every hop, the start included) over decisions
             hops.append([(len(t["trajectory"]) - 1) / max(n, 1) for t, n in zip(res.trajectories(), d, strict=True)])
-    dec, stop, hops = np.concatenate(dec), np.concatenate(stop), np.concatenate(hops)
+            goal_m.append([st.graph.distances[st.graph.index[st.viewpoint], st.graph.index[st.episode.goal]]
+                           for st in res.states])  # fmt: skip
+    dec, stop, hops, goal_m = map(np.concatenate, (dec, stop, hops, goal_m))
     return {"checkpoint": str(checkpoint), "split": split, "episodes": len(dec),
             "decisions_per_episode": round(float(dec.mean()), 2), "stopped_pct": round(100 * float(stop.mean()), 1),
             "hit_max_steps_pct": round(100 * float((dec >= meta.train.max_steps).mean()), 1),
-            "hops_per_decision": round(float(hops.mean()), 3)}  # fmt: skip
+            "hops_per_decision": round(float(hops.mean()), 3),
+            "ends_on_goal_pct": round(100 * float((goal_m == 0).mean()), 1),
+            "ends_within_3m_pct": round(100 * float((goal_m < SUCCESS_M).mean()), 1)}  # fmt: skip
 
 
 if __name__ == "__main__":

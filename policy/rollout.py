@@ -8,6 +8,7 @@ of `encode_panorama` + `score_nodes` over every episode still running. The feedb
 - "expl_sample": DUET's exploration DAgger: greedy, but a uniformly random allowed action (STOP included) with
   probability 1 - `expl_max_ratio`;
   both take the expert's action instead with probability `expert_mix` (DAgger's beta, Ross et al. 2011);
+  every mode labels each decision with `policy.env.expert_action` under `expert_cost` ("full": DUET's rule);
 - "argmax": greedy evaluation.
 
 "teacher" and "sample" rollouts end when the agent stands at the goal (DUET: `a_t_stop` is "at the goal", not
@@ -207,6 +208,7 @@ def rollout(
     with_loss: bool | None = None,
     expl_max_ratio: float = 0.6,
     expert_mix: float = 0.0,
+    expert_cost: str = "full",
     mask_geometry: bool = False,
     geometry_ensemble: bool = False,
 ) -> RolloutResult:
@@ -229,8 +231,8 @@ def rollout(
     bf16 = bf16_is_fast() if bf16 is None else bf16
     with autocast_context(bf16)():
         return _rollout(model, env, episodes, feedback, max_steps=max_steps, bf16=bf16, with_loss=with_loss,
-                        expl_max_ratio=expl_max_ratio, expert_mix=expert_mix, mask_geometry=mask_geometry,
-                        geometry_ensemble=geometry_ensemble)  # fmt: skip
+                        expl_max_ratio=expl_max_ratio, expert_mix=expert_mix, expert_cost=expert_cost,
+                        mask_geometry=mask_geometry, geometry_ensemble=geometry_ensemble)  # fmt: skip
 
 
 class DecisionLog:
@@ -430,8 +432,8 @@ class _NodeStream:
             return model.score_nodes(graph, mem, local).float(), graph.action_mask
 
 
-def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl_max_ratio, expert_mix, mask_geometry,
-             geometry_ensemble) -> RolloutResult:  # fmt: skip
+def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl_max_ratio, expert_mix, expert_cost,
+             mask_geometry, geometry_ensemble) -> RolloutResult:  # fmt: skip
     """Collect: step all episodes (the model is called only when it chooses: sample/argmax), logging each
     decision; then, if `with_loss`, recompute the logged decisions' loss in one batched pass."""
     training = feedback != "argmax"
@@ -477,7 +479,7 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
             [(sid, np.zeros_like(pos), am) for sid, pos, am in feats] if masked else feats for masked in masks
         ]
         feats = stream_feats[0]
-        labels = [expert_action(st, st.gmap.nodes) for st in sts]
+        labels = [expert_action(st, st.gmap.nodes, expert_cost) for st in sts]
         for j, (i, st) in enumerate(zip(run, sts, strict=True)):
             rec = recipes[i]
             log.episode.append(i)

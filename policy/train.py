@@ -2,7 +2,8 @@
 
 Each iteration (DUET / NavGPT-2 `train` with feedback "sample" and ml_weight 0.2):
 1. collect: a teacher-forcing rollout along the expert ("teacher") on one batch and an on-policy rollout with
-   sampled actions ("sample", DAgger) on the next; both label every decision with `policy.env.expert_action`;
+   sampled actions ("sample", DAgger) on the next; both label every decision with `policy.env.expert_action`
+   (the DAgger rollout with the cost `TrainConfig.expert_cost` names);
 2. loss = bc_weight * L_BC + L_DAgger, each the cross-entropy summed over steps divided by the batch size;
    `official_loss` keeps only L_DAgger, as the official code (it assigns the loss instead of adding; its
    teacher rollout still runs, here without gradients, so the RNG stream is the same); mode "bc" uses L_BC only;
@@ -77,9 +78,8 @@ def batch_at(n: int, batch_size: int, k: int, seed: int, stream: int) -> list[in
 def dagger_rollout(model: GASAPolicy, env: NavEnv, episodes: list[Episode], cfg: TrainConfig, **kw) -> RolloutResult:
     """The DAgger rollout of one iteration, as `cfg` configures it (feedback, exploration, expert mix); `kw` go to
     `rollout` (max_steps, bf16, with_loss). One place for both `iteration_loss` and `iteration_backward`."""
-    return rollout(
-        model, env, episodes, cfg.dagger_feedback, expl_max_ratio=cfg.expl_max_ratio, expert_mix=cfg.expert_mix, **kw
-    )
+    return rollout(model, env, episodes, cfg.dagger_feedback, expl_max_ratio=cfg.expl_max_ratio,
+                   expert_mix=cfg.expert_mix, expert_cost=cfg.expert_cost, **kw)  # fmt: skip
 
 
 def iteration_loss(

@@ -16,6 +16,7 @@ from typing import Any
 from pipeline.errors import InputError, check_bool, check_int, check_number
 from pipeline.jsonio import read_json
 from pipeline.precision import bf16_is_fast
+from policy.env import EXPERT_COSTS
 from policy.model import PolicyConfig
 
 MODES = ("bc+dagger", "bc")
@@ -61,6 +62,11 @@ class TrainConfig:
     # with this probability and the policy's otherwise (0 = official: the policy's always), so its states stay
     # nearer the path; the labels are the expert's at every decision either way
     expert_mix: float = 0.0
+    # the DAgger labels' cost d(cur, v) + d(v, goal): "full" = DUET, both terms on the full graph;
+    # "walked" = d(cur, v) on the partial graph, what the agent walks to reach v (our deviation, see
+    # `policy.env.expert_action`); identical labels on the ground-truth path, so it changes only DAgger's
+    # (measured on the demo: 3-4% of them, and no gain; docs/experiments.md, the "walked" expert)
+    expert_cost: str = "full"
     max_steps: int = 15  # decisions per episode (max_action_len)
     eval_every: int = 2_500  # iterations between evaluations + checkpoints (official: 2500)
     eval_splits: tuple[str, ...] = ("val_seen", "val_unseen")  # splits evaluated greedily at each eval
@@ -115,6 +121,10 @@ class TrainConfig:
                 WHERE,
                 f"expected one of {', '.join(DAGGER_FEEDBACKS)}, got {self.dagger_feedback!r}",
                 field="dagger_feedback",
+            )
+        if self.expert_cost not in EXPERT_COSTS:
+            raise InputError(
+                WHERE, f"expected one of {', '.join(EXPERT_COSTS)}, got {self.expert_cost!r}", field="expert_cost"
             )
         check_number(self.expl_max_ratio, WHERE, "expl_max_ratio", "a number in [0, 1]", 0.0, 1.0)
         check_number(self.expert_mix, WHERE, "expert_mix", "a probability in [0, 1]", 0.0, 1.0)

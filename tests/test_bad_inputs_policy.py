@@ -190,6 +190,11 @@ def _(root, request):
     return _train(root, "expert_mix", "a probability in .0, 1., got 1.5", "--expert-mix", "1.5")
 
 
+@case("train_expert_cost_unknown")
+def _(root, request):
+    return _train(root, "expert_cost", "full, walked, got 'euclid'", "--expert-cost", "euclid")
+
+
 @case("train_lr_final_above_lr")
 def _(root, request):
     return _train(root, "lr_final", "at most lr", "--lr-schedule", "cosine", "--lr-final", "1")

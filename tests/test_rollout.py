@@ -107,6 +107,56 @@ def test_expert_label_rule_first_index_wins_ties(world):
     assert expert_action(st, ["g00", "g01"]) == 0  # at the goal: STOP
 
 
+def test_walked_expert_cost_reads_the_partial_graph(world):
+    """The "walked" cost charges d(cur, v) as the agent would walk it on its partial map, "full" (DUET) as the
+    full graph has it: a ghost whose known route is long loses to a nearer one only under "walked"."""
+    data, store, _ = world
+    env = NavEnv(data, store)
+    (st,) = env.reset([data.episodes("val_seen")[0]])  # g00 -> g01 -> g11
+    st.gmap.observe("g00", 0, ["g01", "g10"], [5.0, 2.0])  # the map's only route to g01 is 5 m long
+    env.move(st, "g10")
+    st.gmap.observe("g10", 1, ["g00", "g20"], [2.0, 2.0])  # g11 not seen from g10
+    nodes = ["g00", "g01", "g10", "g20"]
+    # full: g01 4 + 2 m, g20 2 + 4 m, a tie the first index wins; walked: g01 2 + 5 + 2 m against g20's 6 m
+    assert expert_action(st, nodes) == expert_action(st, nodes, "full") == 2
+    assert expert_action(st, nodes, "walked") == 4
+    with pytest.raises(ValueError, match="full, walked|'full', 'walked'"):
+        expert_action(st, nodes, "euclid")
+
+
+def test_walked_expert_cost_keeps_the_teacher_labels(world):
+    data, store, model = world
+    eps = data.episodes("train") + data.episodes("val_unseen")
+    env = NavEnv(data, store)
+    full = rollout(model, env, eps, "teacher")
+    walked = rollout(model, env, eps, "teacher", expert_cost="walked")
+    assert walked.log.labels == full.log.labels and walked.log.chosen == full.log.chosen
+
+
+def test_walked_labels_never_cost_more_to_follow(tiny_world, tmp_path):
+    """On the same exploring rollout (the labels do not steer it), the "walked" label is never dearer to follow
+    (walk on the map, then full-graph to the goal) than DUET's, and in demo houses it is metres cheaper at some
+    decisions. (On the test grid every route is Manhattan, so the two rules always agree.)"""
+    from benchmarks.expert_labels import label_costs
+
+    store = LatentStore(write_random_store(tmp_path / "store", tiny_world, ["val_unseen"], d_model=16))
+    data = DataDir(tiny_world)
+    torch.manual_seed(0)
+    model = GASAPolicy(TINY, store.d_model).eval()
+    env = NavEnv(data, store)
+    eps = data.episodes("val_unseen")[:32]
+    runs = []
+    for cost in ("full", "walked"):
+        torch.manual_seed(3)
+        runs.append(rollout(model, env, eps, "expl_sample", expert_cost=cost, with_loss=False))
+    full, walked = runs
+    assert full.log.chosen == walked.log.chosen
+    fc, wc = label_costs(full.log, full.states), label_costs(walked.log, walked.states)
+    assert (wc <= fc + 1e-4).all()
+    differ = np.asarray(full.log.labels) != np.asarray(walked.log.labels)
+    assert (fc - wc)[differ].max() > 1.0  # some differ by more than a float32 near-tie
+
+
 def test_blind_zeroes_view_latents(world):
     data, store, _ = world
     for blind, nonzero in ((False, True), (True, False)):

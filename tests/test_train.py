@@ -43,6 +43,15 @@ def test_config_presets_load_and_validate():
     assert (official.lr, official.batch_size, official.iterations, official.grad_clip) == (1e-5, 2, 200_000, 40.0)
     assert demo.batch_size >= 16 and demo.iterations < official.iterations
     assert TrainConfig.from_json(REPO / "manifests" / "train_demo.json", lr=0.5).lr == 0.5
+    # the vision check's recipe is the demo preset with the phrase-level match features, and its DAgger
+    # fine-tune keeps that architecture (init_from needs the same one) at a tenth of the rate
+    vision = TrainConfig.from_json(REPO / "manifests" / "train_demo_vision.json")
+    dagger = TrainConfig.from_json(REPO / "manifests" / "train_demo_dagger.json")
+    match = {"match_bins": 8, "match_only": True, "match_window": 3}
+    assert vision == demo.replace(policy=match)
+    assert dagger.policy == vision.policy and dagger.lr == vision.lr / 10
+    assert dagger.mode == "bc+dagger" and dagger.bc_weight == 1.0
+    assert dagger.dagger_feedback == "expl_sample" and dagger.expert_cost == "full"
     with pytest.raises(InputError, match="batch_size"):
         TrainConfig(batch_size=0)
     with pytest.raises(InputError, match="unknown field"):
@@ -53,6 +62,8 @@ def test_config_presets_load_and_validate():
         TrainConfig(dagger_feedback="argmax")
     with pytest.raises(InputError, match="expl_max_ratio"):
         TrainConfig(expl_max_ratio=1.5)
+    with pytest.raises(InputError, match="expert_cost"):
+        TrainConfig(expert_cost="euclid")
     # a preset's string where a number belongs names its field (it was a bare TypeError from the comparison)
     with pytest.raises(InputError, match=r"train_fraction.*fraction in \(0, 1\], got '0.5'"):
         TrainConfig.from_dict({"train_fraction": "0.5"}, "preset.json")
