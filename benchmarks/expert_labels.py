@@ -31,10 +31,8 @@ def label_costs(log, states) -> np.ndarray:
         if label == 0:
             continue
         st = states[i]
-        gm, g = st.gmap, st.graph
-        node = gm.nodes[label - 1]
-        walk = log.dists[s][gm.index[log.viewpoint[s]], label - 1]
-        out[s] = walk + g.distances[g.index[node], g.index[st.episode.goal]]
+        walk = log.dists[s][st.gmap.index[log.viewpoint[s]], label - 1]
+        out[s] = walk + st.graph.distance(st.gmap.nodes[label - 1], st.episode.goal)
     return out
 
 
@@ -51,11 +49,11 @@ def labels_report(checkpoint: Path, store_path: Path, data_dir: Path, split: str
     with torch.no_grad():
         for k in range(0, len(episodes), batch):
             part = episodes[k : k + batch]
-            runs = {}
+            runs = []
             for cost in ("full", "walked"):
-                torch.manual_seed(k)
-                runs[cost] = rollout(model, env, part, "expl_sample", expert_cost=cost, **kw)
-            full, walked = runs["full"], runs["walked"]
+                torch.manual_seed(k)  # the same exploration draws for both labellings
+                runs.append(rollout(model, env, part, "expl_sample", expert_cost=cost, **kw))
+            full, walked = runs
             assert full.log.chosen == walked.log.chosen, "the labels steered the rollout"
             full_c.append(label_costs(full.log, full.states))
             walked_c.append(label_costs(walked.log, walked.states))

@@ -51,8 +51,7 @@ def decisions_report(checkpoint: Path, store_path: Path, data_dir: Path, split: 
             stop.append(s)
             # viewpoints moved through per decision: the trajectory (every hop, the start included) over decisions
             hops.append([(len(t["trajectory"]) - 1) / max(n, 1) for t, n in zip(res.trajectories(), d, strict=True)])
-            goal_m.append([st.graph.distances[st.graph.index[st.viewpoint], st.graph.index[st.episode.goal]]
-                           for st in res.states])  # fmt: skip
+            goal_m.append([st.graph.distance(st.viewpoint, st.episode.goal) for st in res.states])
     dec, stop, hops, goal_m = map(np.concatenate, (dec, stop, hops, goal_m))
     return {"checkpoint": str(checkpoint), "split": split, "episodes": len(dec),
             "decisions_per_episode": round(float(dec.mean()), 2), "stopped_pct": round(100 * float(stop.mean()), 1),
