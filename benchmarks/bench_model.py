@@ -1,7 +1,8 @@
 """Speed of the GASA policy alone (no environment, no store) at the shapes of issue 5, against GEMM peaks.
 
 Shapes: B = 8 episodes, 4 candidates, 60 instruction tokens, 20 graph nodes, d_llm = 2048 (FlanT5-XL), default
-PolicyConfig (H = 768). Prints, in fp32 and under torch.autocast("cpu", dtype=torch.bfloat16):
+PolicyConfig (H = 768). Prints, in fp32 and (where bf16 is native, or with --dtypes) under
+torch.autocast("cpu", dtype=torch.bfloat16):
 
 - "step": one decision trained on its own, like the official measurement (501 ms fp32 / 373 ms bf16 on this
   machine): encode_instruction + encode_panorama + score_nodes + cross-entropy, backward, grad-norm clip 40,
@@ -13,7 +14,8 @@ PolicyConfig (H = 768). Prints, in fp32 and under torch.autocast("cpu", dtype=to
 - analytic forward GFLOPs (policy.model.policy_flops) and achieved GFLOP/s, against measured 2048^3 GEMM
   throughput in fp32 and bf16.
 
-Run: .venv/bin/python benchmarks/bench_model.py [--repeats 10] [--steps 6] [--attention math sdpa] [--json OUT]
+Run: .venv/bin/python benchmarks/bench_model.py [--repeats 10] [--steps 6] [--attention math sdpa] [--dtypes fp32 bf16]
+[--json OUT]
 """
 
 from __future__ import annotations
@@ -117,7 +119,7 @@ def bench_config(attention: str, dtype: str, repeats: int, steps: int) -> dict[s
     # what training runs now (policy/rollout.py decisions_loss): all `steps` decisions of the B episodes in ONE
     # forward over B * steps rows, cross-attention grouped per episode; one backward, one clip + AdamW
     rep = lambda t: t.repeat_interleave(steps, 0)  # noqa: E731  [B, ...] -> [B * steps, ...], episode-major
-    pano_s = PanoramaBatch(*(rep(t) for t in pano))
+    pano_s = PanoramaBatch(*(None if t is None else rep(t) for t in pano))  # match features are None here
     g_s = {k: rep(v) for k, v in g.items()}
 
     def batched_loss() -> torch.Tensor:
@@ -190,24 +192,34 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--steps", type=int, default=6, help="decisions per episode (R2R averages ~6)")
     parser.add_argument("--attention", nargs="+", default=["math"], choices=["math", "sdpa"])
+    parser.add_argument(
+        "--dtypes", nargs="+", default=None, choices=["fp32", "bf16"],
+        help="default: fp32, and bf16 where it is native (pipeline.precision; emulated bf16 is ~100x slower)",
+    )  # fmt: skip
     parser.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     args = parser.parse_args()
-    results = run(args.attention, args.repeats, args.steps)
+    results = run(args.attention, args.repeats, args.steps, args.dtypes)
     if args.json is not None:
         args.json.write_text(json.dumps(results, indent=2))
 
 
-def run(attentions: list[str], repeats: int, steps: int) -> dict[str, object]:
-    """Measure and print every figure of the module docstring; returns them (also used by bench_policy --model)."""
+def run(attentions: list[str], repeats: int, steps: int, dtypes: list[str] | None = None) -> dict[str, object]:
+    """Measure and print every figure of the module docstring; returns them (also used by bench_policy --model).
+
+    `dtypes` None = fp32, plus bf16 where the CPU has native bf16 matmuls: emulated bf16 (AVX2) runs 2048^3 GEMMs
+    at under 1 GFLOP/s, so its peak and its rows would take most of an hour and say nothing."""
+    from pipeline.precision import bf16_is_fast
+
+    dtypes = dtypes or (["fp32", "bf16"] if bf16_is_fast() else ["fp32"])
     cfg = PolicyConfig()
     flops = policy_flops(cfg, D_LLM, B, C, L, N)
-    peaks = {"fp32": gemm_gflops(torch.float32), "bf16": gemm_gflops(torch.bfloat16)}
+    peaks = {d: gemm_gflops(torch.float32 if d == "fp32" else torch.bfloat16) for d in dict.fromkeys(["fp32", *dtypes])}
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
     print(f"parameters (default config, d_llm {D_LLM}): {count_parameters(GASAPolicy(cfg, D_LLM)):,}")
-    print(
-        f"GEMM 2048^3 peak: fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s "
-        f"(x{peaks['bf16'] / peaks['fp32']:.1f})"
-    )
+    bf16_peak = f"bf16 {peaks['bf16']:.0f} GFLOP/s (x{peaks['bf16'] / peaks['fp32']:.1f})" if "bf16" in peaks else (
+        "bf16 not measured (not native on this CPU)"
+    )  # fmt: skip
+    print(f"GEMM 2048^3 peak: fp32 {peaks['fp32']:.0f} GFLOP/s, {bf16_peak}")
     print(
         f"forward GFLOPs: instruction {flops.instruction / 1e9:.2f} (once per episode), panorama "
         f"{flops.panorama / 1e9:.2f} + graph {flops.graph / 1e9:.2f} = {flops.per_step / 1e9:.2f} per step"
@@ -219,7 +231,7 @@ def run(attentions: list[str], repeats: int, steps: int) -> dict[str, object]:
     }
     fwd_flops = flops.instruction + flops.per_step
     for attention in attentions:
-        for dtype in ("fp32", "bf16"):
+        for dtype in dtypes:
             r = bench_config(attention, dtype, repeats, steps)
             fwd_gflops = fwd_flops / r["forward_ms"] / 1e6
             train_gflops = 3 * fwd_flops / (r["forward_ms"] + r["backward_ms"]) / 1e6
@@ -263,10 +275,11 @@ def run(attentions: list[str], repeats: int, steps: int) -> dict[str, object]:
                 f"  eval step {r['eval_step_ms']:.1f} ms ({r['eval_step_cached_instruction_ms']:.1f} ms with "
                 f"the instruction memory cached)"
             )
+            ref = "bf16" if "bf16" in peaks else "fp32"  # the issue's target is a fraction of the bf16 peak
             print(
                 f"  forward {fwd_gflops:.0f} GFLOP/s = {fwd_gflops / peaks[dtype]:.0%} of {dtype} GEMM peak, "
-                f"{fwd_gflops / peaks['bf16']:.0%} of bf16 peak; training (3x forward FLOPs) "
-                f"{train_gflops:.0f} GFLOP/s = {train_gflops / peaks['bf16']:.0%} of bf16 peak"
+                f"{fwd_gflops / peaks[ref]:.0%} of {ref} peak; training (3x forward FLOPs) "
+                f"{train_gflops:.0f} GFLOP/s = {train_gflops / peaks[ref]:.0%} of {ref} peak"
             )
     return results
 

@@ -67,7 +67,8 @@ def main() -> None:
     args = p.parse_args()
 
     splits = args.splits.split(",")
-    store = args.store or args.work / f"synthetic_{args.data_dir.name}_{args.width}"
+    # the splits are in the name: a store written for other splits must not be picked up by mistake
+    store = args.store or args.work / f"synthetic_{args.data_dir.name}_{args.width}_{'+'.join(splits)}"
     if args.store is None and not store.exists():
         t0 = time.perf_counter()
         write_random_store(store, args.data_dir, splits, d_model=args.width)

@@ -25,7 +25,8 @@ class InstructionBatch(NamedTuple):
 
 
 class PanoramaBatch(NamedTuple):
-    view_latents: Tensor  # [B, C, Q, D] cached latents of the view in which each current candidate is seen
+    view_latents: Tensor | None  # [B, C, Q, D] latents of the view in which each current candidate is seen (None:
+    # not read, see GASAPolicy.encode_panorama's `merged`)
     loc_features: Tensor  # [B, C, 14] `location_features` of each candidate
     mask: Tensor  # [B, C] bool: True = real candidate
     match: Tensor | None = None  # [B, C, M] `policy.view_text_match` features (PolicyConfig.match_bins > 0)

@@ -20,7 +20,7 @@ from policy.env import NavEnv
 from policy.evaluate import Report, score_trajectories
 from policy.model import GASAPolicy
 from policy.predictions import flatten_trajectory
-from policy.rollout import MAX_STEPS, rollout
+from policy.rollout import MAX_STEPS, ViewEmbeddingCache, rollout
 
 
 @torch.no_grad()
@@ -33,7 +33,8 @@ def predict(
 
     Batches are formed scan by scan (a stable sort; R2R files interleave scans), so a batch reads the store
     chunks of one or two scans and the store's LRU cache holds a split's working set of any size. A greedy
-    rollout of an episode does not depend on its batch-mates (padding is masked; tests check it).
+    rollout of an episode does not depend on its batch-mates (padding is masked; tests check it). The views'
+    token merge is computed once per view for the whole call (`policy.rollout.ViewEmbeddingCache`).
     `mask_geometry`: the policy reads no location features (`policy.rollout.rollout`), a diagnostic;
     `geometry_ensemble`: it acts on the mean of its log-probabilities with and without them (`rollout`).
     """
@@ -41,10 +42,12 @@ def predict(
     model.eval()
     order = sorted(range(len(episodes)), key=lambda i: episodes[i].scan)
     out: list[dict | None] = [None] * len(episodes)
+    view_cache = ViewEmbeddingCache()  # the weights are fixed for this call
     for k in range(0, len(order), batch_size):
         idx = order[k : k + batch_size]
         res = rollout(model, env, [episodes[i] for i in idx], "argmax", max_steps=max_steps, bf16=bf16,
-                      mask_geometry=mask_geometry, geometry_ensemble=geometry_ensemble)  # fmt: skip
+                      mask_geometry=mask_geometry, geometry_ensemble=geometry_ensemble,
+                      view_cache=view_cache)  # fmt: skip
         for i, traj in zip(idx, res.trajectories(), strict=True):
             out[i] = traj
     model.train(was_training)

@@ -215,23 +215,48 @@ class GASAPolicy(nn.Module):
         keys, values = kv.permute(3, 2, 0, 4, 1, 5).contiguous().unbind(0)  # [2, X, B, h, L, dh] (see SelfAttention)
         return InstructionMemory(keys, values, bias)
 
-    def encode_panorama(self, pano: PanoramaBatch) -> Tensor:
-        """Current candidates -> [B, C, H] embeddings (zero for padded candidates)."""
-        views, loc, mask = pano.view_latents, pano.loc_features, pano.mask
-        b, c, q, d = views.shape
+    def merge_views(self, views: Tensor) -> Tensor:
+        """The view token merge alone: [n, Q, D] cached latents -> [n, H], one vector per view.
+
+        It reads nothing but the view, so in eval mode (no feature dropout) it is a function of the store row, and
+        greedy evaluation caches it per row (`policy.rollout.ViewEmbeddingCache`): at XL width it is 100 MFLOPs
+        a view, and an evaluation sees each view dozens of times.
+        """
+        n, q, d = views.shape
         if q != self.cfg.n_query or d != self.d_llm:
+            raise ValueError(
+                f"merge_views: view_latents {tuple(views.shape)}, want [n, {self.cfg.n_query}, {self.d_llm}]"
+            )
+        tokens = self.view_norm(self.view_proj(self.feat_drop(views)))  # [n, Q, H]
+        # the 1x1 Conv1d over the Q tokens as a [1, Q] x [n, Q, H] matmul: the same function, without mkldnn's
+        # re-layout of the [n, Q, 1, H] input and its convolution backward (3% of a profiled XL step)
+        w, bias = self.token_merge.weight.view(1, q), self.token_merge.bias
+        return torch.matmul(w.to(tokens.dtype), tokens).squeeze(-2) + bias.to(tokens.dtype)  # [n, H]
+
+    def encode_panorama(self, pano: PanoramaBatch, merged: Tensor | None = None) -> Tensor:
+        """Current candidates -> [B, C, H] embeddings (zero for padded candidates).
+
+        `merged`: `merge_views` of the real candidates, [n, H] in the order of `pano.mask`'s True entries, computed
+        beforehand (a cache); `pano.view_latents` is then not read and may be None.
+        """
+        views, loc, mask = pano.view_latents, pano.loc_features, pano.mask
+        b, c = mask.shape
+        if views is not None and tuple(views.shape) != (b, c, self.cfg.n_query, self.d_llm):
             raise ValueError(
                 f"encode_panorama: view_latents {tuple(views.shape)}, want [B, C, {self.cfg.n_query}, {self.d_llm}]"
             )
         if self.cfg.match_only:  # the view-latent embedding sees zeros, as a blind policy's
-            x = views.new_zeros(b, c, self.cfg.hidden)
+            x = (loc if views is None else views).new_zeros(b, c, self.cfg.hidden)
         else:
             real = mask.reshape(-1).nonzero().squeeze(1)  # [n] flat indices of real candidates
-            tokens = self.view_norm(self.view_proj(self.feat_drop(views.reshape(b * c, q, d)[real])))  # [n, Q, H]
-            # the 1x1 Conv1d over the Q tokens as a [1, Q] x [n, Q, H] matmul: the same function, without mkldnn's
-            # re-layout of the [n, Q, 1, H] input and its convolution backward (3% of a profiled XL step)
-            w, bias = self.token_merge.weight.view(1, q), self.token_merge.bias
-            merged = torch.matmul(w.to(tokens.dtype), tokens).squeeze(-2) + bias.to(tokens.dtype)  # [n, H]
+            if merged is None:
+                if views is None:
+                    raise ValueError("encode_panorama: needs view_latents or merged")
+                merged = self.merge_views(views.reshape(b * c, *views.shape[2:])[real])
+            elif merged.shape != (len(real), self.cfg.hidden):
+                raise ValueError(
+                    f"encode_panorama: merged {tuple(merged.shape)}, want [{len(real)}, {self.cfg.hidden}]"
+                )
             x = merged.new_zeros(b * c, merged.shape[-1]).index_copy(0, real, merged).view(b, c, -1)  # [B, C, H]
         x = self.img_norm(self.img_linear(x))
         if self.match_linear is not None:

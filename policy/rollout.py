@@ -129,16 +129,17 @@ def _panorama(env: NavEnv, states: list[EpisodeState], dtype: torch.dtype):
 
 
 def _panorama_batch(env: NavEnv, rows: list[np.ndarray], locs: list[np.ndarray], dtype: torch.dtype,
-                    matches: list[np.ndarray] | None = None) -> PanoramaBatch:  # fmt: skip
+                    matches: list[np.ndarray] | None = None, with_views: bool = True) -> PanoramaBatch:  # fmt: skip
+    """`with_views` False: no view latents are read (None), for a caller that brings `merge_views` itself."""
     b, c = len(rows), _round_up(max(len(r) for r in rows), CAND_BUCKET)
     loc = np.zeros((b, c, LOC_DIM), dtype=np.float32)
     mask = np.zeros((b, c), dtype=bool)
     for i, (r, lc) in enumerate(zip(rows, locs, strict=True)):
         mask[i, : len(r)] = True
         loc[i, : len(r)] = lc
-    views = torch.zeros(b, c, N_QUERY, env.store.d_model, dtype=dtype)
+    views = torch.zeros(b, c, N_QUERY, env.store.d_model, dtype=dtype) if with_views else None
     flat = np.concatenate(rows)
-    if len(flat) and not env.blind:
+    if views is not None and len(flat) and not env.blind:
         views[torch.from_numpy(mask)] = torch.from_numpy(env.view_latents(flat)).to(dtype)
     match = None
     if matches is not None:
@@ -211,6 +212,7 @@ def rollout(
     expert_cost: str = "full",
     mask_geometry: bool = False,
     geometry_ensemble: bool = False,
+    view_cache: ViewEmbeddingCache | None = None,
 ) -> RolloutResult:
     """Run one batch of episodes to the end; see the module docstring. `with_loss` defaults to training modes.
     `mask_geometry` zeroes every location and position feature the policy reads (and logs), as `decisions_loss`
@@ -218,6 +220,7 @@ def rollout(
     `geometry_ensemble` scores every decision twice, as is and with the geometry masked, and acts on the mean of
     the two log-probabilities: the test-time use of a policy trained with `TrainConfig.geometry_dropout`, which
     can act either way. It has no loss pass (the log holds the unmasked stream), so it is for evaluation only.
+    `view_cache`: reuse the views' token merge across decisions and calls (`ViewEmbeddingCache`; eval mode only).
 
     The whole rollout runs inside ONE autocast region: autocast caches the bf16 copy of every weight for the
     region, so each weight is cast once per rollout (and its gradient copied back once) instead of at every
@@ -232,7 +235,8 @@ def rollout(
     with autocast_context(bf16)():
         return _rollout(model, env, episodes, feedback, max_steps=max_steps, bf16=bf16, with_loss=with_loss,
                         expl_max_ratio=expl_max_ratio, expert_mix=expert_mix, expert_cost=expert_cost,
-                        mask_geometry=mask_geometry, geometry_ensemble=geometry_ensemble)  # fmt: skip
+                        mask_geometry=mask_geometry, geometry_ensemble=geometry_ensemble,
+                        view_cache=view_cache)  # fmt: skip
 
 
 class DecisionLog:
@@ -380,6 +384,43 @@ def _explore(probs: Tensor, action_mask: Tensor, expl_max_ratio: float) -> list[
     return torch.where(explore, pick, probs.argmax(-1)).tolist()
 
 
+class ViewEmbeddingCache:
+    """`GASAPolicy.merge_views` of each store row seen so far, for greedy evaluation.
+
+    The token merge reads only the view, so with fixed weights in eval mode (no feature dropout) it is a function
+    of the row. A cache is valid for one model, env (blind or not) and dtype, the rows being its only key:
+    `policy.evaluate_policy.predict` keeps one per call. It is 100 MFLOPs per view at XL width,
+    and an evaluation meets each view many times (the same viewpoints from episode to episode; ghost nodes seen
+    again), so a hit also skips the store read of the view's [32, d] latents. The table is [n, H] in the merge's
+    dtype: 3 KB per view at H = 768, 119 MB if all 38,794 R2R candidate views were met.
+    """
+
+    def __init__(self) -> None:
+        self._slot: dict[int, int] = {}
+        self._table: Tensor | None = None  # grown by doubling: appending by concatenation would be quadratic
+
+    def __len__(self) -> int:
+        return len(self._slot)
+
+    def merged(self, model: GASAPolicy, env: NavEnv, rows: np.ndarray, dtype: torch.dtype) -> Tensor:
+        """[len(rows), H]: the merged embedding of each store row, computing only rows not seen before."""
+        if model.training:
+            raise ValueError("ViewEmbeddingCache: the model is in training mode (feature dropout is random)")
+        keys = [int(r) for r in rows]
+        missing = [r for r in dict.fromkeys(keys) if r not in self._slot]
+        if missing or self._table is None:
+            new = model.merge_views(torch.from_numpy(env.view_latents(np.asarray(missing, np.int64))).to(dtype))
+            n, need = len(self._slot), len(self._slot) + len(missing)
+            if self._table is None or need > len(self._table):
+                table = new.new_empty(max(2 * need, 256), new.shape[1])
+                if self._table is not None:
+                    table[:n] = self._table[:n]
+                self._table = table
+            self._table[n:need] = new
+            self._slot.update((r, n + i) for i, r in enumerate(missing))
+        return self._table[torch.tensor([self._slot[r] for r in keys], dtype=torch.long)]
+
+
 @dataclass
 class _NodeStream:
     """The sequential rollout's node embeddings: [B, K, H] sums and [B, K] counts (see the module docstring)."""
@@ -392,14 +433,19 @@ class _NodeStream:
         return cls(torch.zeros(b, 0, h), np.zeros((b, 0), dtype=np.float32))
 
     def score(self, model, env, run, sts, cands, rows, loc, feats, k, mem, cand_nodes, dtype,
-              matches=None) -> tuple[Tensor, Tensor]:  # fmt: skip
+              matches=None, view_cache: ViewEmbeddingCache | None = None) -> tuple[Tensor, Tensor]:  # fmt: skip
         """Update the node embeddings with this step's observations and return the logits [len(run), 1 + k]
         of the running episodes and their action mask (`cand_nodes`: the step's logged graph node of each
-        candidate)."""
+        candidate; `view_cache`: where the views' token merge comes from, in eval mode)."""
         b, h = self.sums.shape[0], self.sums.shape[2]
         with torch.no_grad():
-            pano = _panorama_batch(env, rows, loc, dtype, matches)
-            cand_emb = model.encode_panorama(pano).float()  # [b, C, H]
+            # a match-only policy reads no view latents at all; with a cache, only the rows it has not seen
+            reads_views = view_cache is None and not model.cfg.match_only
+            pano = _panorama_batch(env, rows, loc, dtype, matches, with_views=reads_views)
+            merged = None
+            if view_cache is not None and not model.cfg.match_only:
+                merged = view_cache.merged(model, env, np.concatenate(rows), dtype)
+            cand_emb = model.encode_panorama(pano, merged).float()  # [b, C, H]
             if k > self.sums.shape[1]:
                 self.sums = torch.cat([self.sums, self.sums.new_zeros(b, k - self.sums.shape[1], h)], dim=1)
                 self.counts = np.concatenate([self.counts, np.zeros((b, k - self.counts.shape[1]), np.float32)], axis=1)
@@ -433,7 +479,7 @@ class _NodeStream:
 
 
 def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl_max_ratio, expert_mix, expert_cost,
-             mask_geometry, geometry_ensemble) -> RolloutResult:  # fmt: skip
+             mask_geometry, geometry_ensemble, view_cache) -> RolloutResult:  # fmt: skip
     """Collect: step all episodes (the model is called only when it chooses: sample/argmax), logging each
     decision; then, if `with_loss`, recompute the logged decisions' loss in one batched pass."""
     training = feedback != "argmax"
@@ -502,7 +548,7 @@ def _rollout(model, env, episodes, feedback, *, max_steps, bf16, with_loss, expl
                 # the last step (the gather copies every layer's keys/values: 14% of a demo evaluation)
                 mem, mem_rows = (memory if len(run) == b else memory.select(torch.tensor(run))), run
             scored = [stream.score(model, env, run, sts, cands, rows, sl, sf, k, mem, log.cand_node[s0:], dtype,
-                                   matches)
+                                   matches, view_cache)
                       for stream, sl, sf in zip(streams, stream_loc, stream_feats, strict=True)]  # fmt: skip
             stream_logits, action_mask = [lg for lg, _ in scored], scored[0][1]  # the streams share the mask
             # a geometry ensemble averages the streams' log-probabilities (a product of experts)

@@ -138,3 +138,30 @@ def test_match_only_reads_the_views_through_the_match_features_alone():
     assert not torch.allclose(out, other)
     with pytest.raises(ValueError, match="match_only=True needs match_bins > 0"):
         PolicyConfig(match_only=True)
+
+
+def test_bench_model_runs_and_its_ratios_follow_from_its_timings(monkeypatch):
+    """benchmarks/bench_model.py at toy shapes (its timings are not asserted, only its bookkeeping): every figure
+    it derives is the stated function of the measured ones. It had crashed for a stop on the optional match
+    field of `PanoramaBatch` without any test noticing."""
+    from benchmarks import bench_model as bm
+
+    b, steps = 2, 2
+    for name, value in {"B": b, "C": 2, "L": 5, "N": 6, "D_LLM": D_LLM}.items():
+        monkeypatch.setattr(bm, name, value)
+    monkeypatch.setattr(bm, "gemm_gflops", lambda dtype: 100.0)  # the peak is not under test
+    out = bm.run(["math"], repeats=1, steps=steps, dtypes=["fp32"])
+    assert set(out) == {"peaks_gflops", "flops", "shapes", "math/fp32"}  # no bf16 rows when not asked for
+    assert out["peaks_gflops"] == {"fp32": 100.0}
+    r = out["math/fp32"]
+    assert all(v > 0 and v == v for v in r.values()), r
+    assert r["speedup_step_vs_official"] == pytest.approx(bm.OFFICIAL_MS["fp32"] / r["step_ms"])
+    assert r["train_episodes_per_s"] == pytest.approx(2 * b / r["iteration_ms"] * 1e3)  # BC + DAgger rollouts
+    official_iteration = 2 * steps * (bm.OFFICIAL_MS["fp32"] - bm.OFFICIAL_OPT_MS) + bm.OFFICIAL_OPT_MS
+    assert r["speedup_train_episodes_vs_official_est"] == pytest.approx(official_iteration / r["iteration_ms"])
+    from policy.model import policy_flops
+
+    flops = policy_flops(PolicyConfig(), D_LLM, b, 2, 5, 6)
+    assert out["flops"] == flops._asdict()
+    fwd = flops.instruction + flops.per_step
+    assert r["forward_gflops_per_s"] == pytest.approx(fwd / r["forward_ms"] / 1e6)

@@ -14,7 +14,7 @@ from pipeline.synthetic_store import write_random_store
 from policy.env import NavEnv, expert_action
 from policy.evaluate_policy import score_predictions
 from policy.model import GASAPolicy, PolicyConfig
-from policy.rollout import _end, _panorama, rollout
+from policy.rollout import ViewEmbeddingCache, _end, _panorama, rollout
 from policy.view_text_match import match_features, phrase_means, unit_rows
 
 TINY = PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2)
@@ -419,3 +419,50 @@ def test_byte_cache_evicts_the_least_recently_used():
     assert big.shape == (10,) and "huge" not in c and c.nbytes == 24
     with pytest.raises(ValueError, match="max_bytes"):
         ByteCache(-1)
+
+
+@pytest.mark.parametrize("change", [{}, {"match_bins": 2, "match_only": True}, {"dynamic_fusion": True}])
+def test_view_cache_changes_no_decision_and_merges_each_view_once(world, monkeypatch, change):
+    """Greedy rollouts with a `ViewEmbeddingCache` (what `predict` runs) score every decision as without it, and
+    a second call through the same cache merges no view again; a match-only policy merges none at all."""
+    data, store, _ = world
+    torch.manual_seed(0)
+    model = GASAPolicy(dataclasses.replace(TINY, **change), store.d_model).eval()
+    eps = data.episodes("val_unseen")
+    merges, logits = [], []
+    merge, score = model.merge_views, model.score_nodes
+
+    def merge_spy(views):
+        merges.append(len(views))
+        return merge(views)
+
+    def score_spy(graph, memory, local=None):
+        out = score(graph, memory, local)
+        logits.append(out)
+        return out
+
+    monkeypatch.setattr(model, "merge_views", merge_spy)
+    monkeypatch.setattr(model, "score_nodes", score_spy)
+    runs = {}
+    cache = ViewEmbeddingCache()
+    for name, vc in (("plain", None), ("cached", cache), ("again", cache)):
+        merges.clear(), logits.clear()
+        res = rollout(model, NavEnv(data, store), eps, "argmax", bf16=False, view_cache=vc)
+        runs[name] = (res.trajectories(), list(logits), sum(merges))
+    plain, cached, again = runs["plain"], runs["cached"], runs["again"]
+    assert cached[0] == plain[0] == again[0]
+    assert len(cached[1]) == len(plain[1])
+    for a, b in zip(cached[1], plain[1], strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    if change.get("match_only"):
+        assert plain[2] == cached[2] == again[2] == 0 and len(cache) == 0
+    else:
+        assert cached[2] == len(cache) < plain[2]  # each distinct view once, against once per sighting
+        assert again[2] == 0
+
+
+def test_view_cache_refuses_a_model_in_training_mode(world):
+    data, store, model = world
+    model.train()
+    with pytest.raises(ValueError, match="training mode"):
+        rollout(model, NavEnv(data, store), data.episodes("val_unseen"), "argmax", view_cache=ViewEmbeddingCache())
