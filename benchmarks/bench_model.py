@@ -207,7 +207,7 @@ def run(attentions: list[str], repeats: int, steps: int, dtypes: list[str] | Non
     """Measure and print every figure of the module docstring; returns them (also used by bench_policy --model).
 
     `dtypes` None = fp32, plus bf16 where the CPU has native bf16 matmuls: emulated bf16 (AVX2) runs 2048^3 GEMMs
-    at under 1 GFLOP/s, so its peak and its rows would take most of an hour and say nothing."""
+    at under 1 GFLOP/s (fp32: ~100), so its rows would take hours and say nothing about the bf16 targets."""
     from pipeline.precision import bf16_is_fast
 
     dtypes = dtypes or (["fp32", "bf16"] if bf16_is_fast() else ["fp32"])

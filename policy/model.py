@@ -220,7 +220,7 @@ class GASAPolicy(nn.Module):
 
         It reads nothing but the view, so in eval mode (no feature dropout) it is a function of the store row, and
         greedy evaluation caches it per row (`policy.rollout.ViewEmbeddingCache`): at XL width it is 100 MFLOPs
-        a view, and an evaluation sees each view dozens of times.
+        a view, and an evaluation sees each view several times.
         """
         n, q, d = views.shape
         if q != self.cfg.n_query or d != self.d_llm:

@@ -389,9 +389,10 @@ class ViewEmbeddingCache:
 
     The token merge reads only the view, so with fixed weights in eval mode (no feature dropout) it is a function
     of the row. A cache is valid for one model, env (blind or not) and dtype, the rows being its only key:
-    `policy.evaluate_policy.predict` keeps one per call. It is 100 MFLOPs per view at XL width,
-    and an evaluation meets each view many times (the same viewpoints from episode to episode; ghost nodes seen
-    again), so a hit also skips the store read of the view's [32, d] latents. The table is [n, H] in the merge's
+    `policy.evaluate_policy.predict` keeps one per call. A merge costs 100 MFLOPs per view at XL width, and an
+    evaluation meets each view several times: the same viewpoints recur from episode to episode (and within one,
+    when the agent comes back), 4.4 sightings per merged view over 256 XL val_unseen episodes of an untrained
+    policy. A hit also skips the store read of the view's [32, d] latents. The table is [n, H] in the merge's
     dtype: 3 KB per view at H = 768, 119 MB if all 38,794 R2R candidate views were met.
     """
 
