@@ -130,7 +130,8 @@ def _panorama(env: NavEnv, states: list[EpisodeState], dtype: torch.dtype):
 
 def _panorama_batch(env: NavEnv, rows: list[np.ndarray], locs: list[np.ndarray], dtype: torch.dtype,
                     matches: list[np.ndarray] | None = None, with_views: bool = True) -> PanoramaBatch:  # fmt: skip
-    """`with_views` False: no view latents are read (None), for a caller that brings `merge_views` itself."""
+    """`with_views` False: no view latents are read (None), for a caller that brings `merge_views` itself (a
+    `ViewEmbeddingCache`) or a match-only policy, which merges no view."""
     b, c = len(rows), _round_up(max(len(r) for r in rows), CAND_BUCKET)
     loc = np.zeros((b, c, LOC_DIM), dtype=np.float32)
     mask = np.zeros((b, c), dtype=bool)
@@ -409,7 +410,7 @@ class ViewEmbeddingCache:
             raise ValueError("ViewEmbeddingCache: the model is in training mode (feature dropout is random)")
         keys = [int(r) for r in rows]
         missing = [r for r in dict.fromkeys(keys) if r not in self._slot]
-        if missing or self._table is None:
+        if missing or self._table is None:  # an empty first call still makes the table (the merge's dtype)
             new = model.merge_views(torch.from_numpy(env.view_latents(np.asarray(missing, np.int64))).to(dtype))
             n, need = len(self._slot), len(self._slot) + len(missing)
             if self._table is None or need > len(self._table):
@@ -440,12 +441,13 @@ class _NodeStream:
         candidate; `view_cache`: where the views' token merge comes from, in eval mode)."""
         b, h = self.sums.shape[0], self.sums.shape[2]
         with torch.no_grad():
-            # a match-only policy reads no view latents at all; with a cache, only the rows it has not seen
-            reads_views = view_cache is None and not model.cfg.match_only
-            pano = _panorama_batch(env, rows, loc, dtype, matches, with_views=reads_views)
+            # the views' token merge comes from the cache when there is one (it reads only the rows it has not
+            # seen); a match-only policy merges no view, so neither path reads the latent batch then
             merged = None
             if view_cache is not None and not model.cfg.match_only:
                 merged = view_cache.merged(model, env, np.concatenate(rows), dtype)
+            with_views = merged is None and not model.cfg.match_only
+            pano = _panorama_batch(env, rows, loc, dtype, matches, with_views=with_views)
             cand_emb = model.encode_panorama(pano, merged).float()  # [b, C, H]
             if k > self.sums.shape[1]:
                 self.sums = torch.cat([self.sums, self.sums.new_zeros(b, k - self.sums.shape[1], h)], dim=1)
