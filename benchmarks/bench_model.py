@@ -177,6 +177,8 @@ def bench_config(attention: str, dtype: str, repeats: int, steps: int) -> dict[s
     return {
         "step_ms": step_ms,
         "forward_ms": fwd_ms,
+        "forward_backward_ms": fwd_bwd_ms,
+        # a difference of two noisy timings: negative on a busy machine with few repeats
         "backward_ms": fwd_bwd_ms - fwd_ms,
         "clip_adamw_ms": opt_ms,
         "episode_ms": episode_ms,
@@ -234,7 +236,7 @@ def run(attentions: list[str], repeats: int, steps: int, dtypes: list[str] | Non
         for dtype in dtypes:
             r = bench_config(attention, dtype, repeats, steps)
             fwd_gflops = fwd_flops / r["forward_ms"] / 1e6
-            train_gflops = 3 * fwd_flops / (r["forward_ms"] + r["backward_ms"]) / 1e6
+            train_gflops = 3 * fwd_flops / r["forward_backward_ms"] / 1e6
             official_episode = steps * (OFFICIAL_MS[dtype] - OFFICIAL_OPT_MS) + OFFICIAL_OPT_MS
             # the official iteration: teacher + sampled rollout, one step per decision (forward + backward), one
             # AdamW; against its fp32 figure too (the figure issue 5's x5 target is stated against)

@@ -154,7 +154,10 @@ def test_bench_model_runs_and_its_ratios_follow_from_its_timings(monkeypatch):
     assert set(out) == {"peaks_gflops", "flops", "shapes", "math/fp32"}  # no bf16 rows when not asked for
     assert out["peaks_gflops"] == {"fp32": 100.0}
     r = out["math/fp32"]
-    assert all(v > 0 and v == v for v in r.values()), r
+    measured = {k: v for k, v in r.items() if k.endswith("_ms") and k != "backward_ms"}
+    assert all(v > 0 for v in measured.values()), measured  # elapsed times; any load keeps them positive
+    assert all(v == v for v in r.values()), r
+    assert r["backward_ms"] == r["forward_backward_ms"] - r["forward_ms"]  # derived, may be negative under load
     assert r["speedup_step_vs_official"] == pytest.approx(bm.OFFICIAL_MS["fp32"] / r["step_ms"])
     assert r["train_episodes_per_s"] == pytest.approx(2 * b / r["iteration_ms"] * 1e3)  # BC + DAgger rollouts
     official_iteration = 2 * steps * (bm.OFFICIAL_MS["fp32"] - bm.OFFICIAL_OPT_MS) + bm.OFFICIAL_OPT_MS
@@ -165,3 +168,4 @@ def test_bench_model_runs_and_its_ratios_follow_from_its_timings(monkeypatch):
     assert out["flops"] == flops._asdict()
     fwd = flops.instruction + flops.per_step
     assert r["forward_gflops_per_s"] == pytest.approx(fwd / r["forward_ms"] / 1e6)
+    assert r["train_gflops_per_s_3x"] == pytest.approx(3 * fwd / r["forward_backward_ms"] / 1e6)
