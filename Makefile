@@ -11,9 +11,9 @@ $(BIN)/navgpt2: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	# one pip call, torch pinned inside pyproject (an unpinned torch pulls a multi-GB CUDA build); bytecode only
-	# for the modules navgpt2 imports (pipeline/bytecode.py: pip's compile-everything was 49 s of a 69 s install)
+	# for the modules navgpt2 imports (tools/bytecode.py: pip's compile-everything was 49 s of a 69 s install)
 	$(BIN)/pip install --quiet --no-compile -e '.[dev]'
-	$(BIN)/python -m pipeline.bytecode
+	$(BIN)/python -m tools.bytecode
 	touch $@
 
 setup: $(BIN)/navgpt2

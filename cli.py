@@ -14,7 +14,7 @@ from typing import Annotated
 
 import typer
 
-from pipeline.errors import InputError
+from pipeline.common.errors import InputError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False)
 DEMO_DIR = Path("demo")
@@ -89,9 +89,9 @@ def candidates(
     data_dir: DataDirOpt = DEMO_DIR,
 ) -> None:
     """Write every included viewpoint's navigable candidates (MatterSim + DUET order) as JSON."""
-    from pipeline.candidates import scan_candidates
-    from pipeline.datadir import DataDir
-    from pipeline.jsonio import atomic_write_json
+    from pipeline.r2r.candidates import scan_candidates
+    from pipeline.r2r.datadir import DataDir
+    from pipeline.common.jsonio import atomic_write_json
 
     data = DataDir(data_dir)
     if not data.has_scan(scan):
@@ -134,7 +134,7 @@ def extract(
     batch_size: Annotated[int, typer.Option(help="views or instructions per forward")] = 64,
 ) -> None:
     """Run the frozen VLM once over the split's candidate views and instructions; cache the latents in zarr."""
-    from pipeline.extract import ExtractConfig, run_extract
+    from pipeline.store.extract import ExtractConfig, run_extract
 
     cfg = ExtractConfig(split=split, data_dir=data_dir, store=store, backbone=backbone, backbone_path=backbone_path,
                         images=images, workers=workers, scheduler=scheduler, device=device, dtype=dtype,
@@ -213,7 +213,7 @@ def train_policy(
 ) -> None:
     """Train the GASA graph policy with BC + DAgger on the cached latents."""
     from policy.train import train_policy as run
-    from policy.train_config import TrainConfig
+    from policy.config import TrainConfig
 
     cfg = TrainConfig.from_json(preset, iterations=iterations, batch_size=batch_size, lr=lr, eval_every=eval_every,
                                 lr_schedule=lr_schedule, lr_decay_start=lr_decay_start, lr_final=lr_final,
@@ -253,9 +253,9 @@ def evaluate(
     allow_partial: Annotated[bool, typer.Option(help="score the episodes present, report the missing")] = False,
 ) -> None:
     """Score a predictions file, or roll out a trained policy (--checkpoint), on a split."""
-    from pipeline.datadir import DataDir
-    from pipeline.jsonio import atomic_write_json
-    from policy.evaluate import format_table, score_trajectories
+    from pipeline.r2r.datadir import DataDir
+    from pipeline.common.jsonio import atomic_write_json
+    from pipeline.r2r.scoring import format_table, score_trajectories
 
     if (predictions is None) == (checkpoint is None):
         raise InputError("--predictions/--checkpoint", "give exactly one of a predictions file or a checkpoint")
@@ -263,14 +263,14 @@ def evaluate(
         raise InputError("--geometry-ensemble", "needs --checkpoint (it is a way to roll a policy out)")
     missing: list[str] = []
     if checkpoint is not None:
-        from policy.evaluate_policy import evaluate_checkpoint
+        from policy.predict import evaluate_checkpoint
 
         out_dir = output.parent if output else checkpoint.parent
         report = evaluate_checkpoint(checkpoint, store, data_dir, split, blind=blind, out_dir=out_dir,
                                      geometry_ensemble=geometry_ensemble)  # fmt: skip
         typer.echo(f"predictions -> {out_dir / f'{split}_predictions.json'}")
     else:
-        from policy.predictions import read_predictions
+        from pipeline.r2r.predictions import read_predictions
 
         data = DataDir(data_dir)
         episodes = data.episodes(split)
@@ -330,7 +330,7 @@ def pretrain_tiny(
 ) -> None:
     """Pre-train the tiny InstructBLIP (all of it) on a separate demo world: the demo's stand-in for the public
     checkpoint, shipped as the `tiny` preset."""
-    from pipeline.tiny_pretrain import PretrainConfig, pretrain_tiny
+    from pipeline.tuning.tiny_pretrain import PretrainConfig, pretrain_tiny
 
     if steps < 1:
         raise InputError("--steps", f"expected >= 1, got {steps}")
@@ -359,7 +359,7 @@ def tune_qformer(
 ) -> None:
     """Stage 1: tune the Q-former (ViT and LLM frozen) with the LLM's loss on NavGPT-Instruct reasoning; write a
     backbone dir that extract/reason accept as --backbone."""
-    from pipeline.stage1 import Stage1Config, tune_qformer
+    from pipeline.tuning.stage1 import Stage1Config, tune_qformer
 
     cfg = Stage1Config.from_json(preset, epochs=epochs, lr=lr, batch_size=batch_size, val_limit=val_limit, seed=seed)
     if batch_size is not None and batch_size < cfg.micro_batch:
@@ -379,7 +379,7 @@ def demo(
     iterations: Annotated[int | None, typer.Option(help="override the demo preset's iterations")] = None,
 ) -> None:
     """The main job: demo world -> extract latents -> train the policy -> evaluate on val_unseen (resumable)."""
-    from policy.demo_job import DemoConfig, run_demo
+    from policy.demo import DemoConfig, run_demo
 
     _check_size(size)
     typer.echo(run_demo(DemoConfig(world, run, seed, size, workers, iterations=iterations), echo=typer.echo))

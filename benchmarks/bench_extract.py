@@ -21,7 +21,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.flops import LLMS, view_flops  # noqa: E402
+from pipeline.vlm.flops import LLMS, view_flops  # noqa: E402
 
 R2R_DISTINCT_VIEWS = 38_794  # distinct candidate views of the 90 MP3D scans (42,936 candidates share them)
 GPU_PEAK_TFLOPS = {"A100 bf16 dense": 312.0, "H100 SXM bf16 dense": 989.0}
@@ -38,7 +38,7 @@ def _timed(fn, repeat: int) -> float:
 
 
 def bench_tiny(batch: int, repeat: int) -> dict:
-    from pipeline.vlm import FrozenVLM, resolve_backbone
+    from pipeline.vlm.backbone import FrozenVLM, resolve_backbone
 
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 255, (168, 224, 3), dtype=np.uint8) for _ in range(batch)]
@@ -66,7 +66,7 @@ def _instructions(n: int) -> list[str]:
 
 
 def bench_extract_command(data_dir: Path, split: str) -> dict:
-    from pipeline.extract import ExtractConfig, run_extract
+    from pipeline.store.extract import ExtractConfig, run_extract
 
     tmp = Path(tempfile.mkdtemp())
     try:

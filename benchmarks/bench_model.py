@@ -196,7 +196,7 @@ def main() -> None:
     parser.add_argument("--attention", nargs="+", default=["math"], choices=["math", "sdpa"])
     parser.add_argument(
         "--dtypes", nargs="+", default=None, choices=["fp32", "bf16"],
-        help="default: fp32, and bf16 where it is native (pipeline.precision; emulated bf16 is ~100x slower)",
+        help="default: fp32, and bf16 where it is native (pipeline.common.precision; emulated bf16 is ~100x slower)",
     )  # fmt: skip
     parser.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     args = parser.parse_args()
@@ -210,7 +210,7 @@ def run(attentions: list[str], repeats: int, steps: int, dtypes: list[str] | Non
 
     `dtypes` None = fp32, plus bf16 where the CPU has native bf16 matmuls: emulated bf16 (AVX2) runs 2048^3 GEMMs
     at under 1 GFLOP/s (fp32: ~100), so its rows would take hours and say nothing about the bf16 targets."""
-    from pipeline.precision import bf16_is_fast
+    from pipeline.common.precision import bf16_is_fast
 
     dtypes = dtypes or (["fp32", "bf16"] if bf16_is_fast() else ["fp32"])
     cfg = PolicyConfig()

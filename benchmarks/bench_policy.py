@@ -28,16 +28,16 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def main() -> None:
-    from pipeline.datadir import DataDir
-    from pipeline.memory import HeapTrimmer
-    from pipeline.precision import bf16_is_fast
-    from pipeline.store import LatentStore
-    from pipeline.synthetic_store import write_random_store
+    from pipeline.r2r.datadir import DataDir
+    from pipeline.common.memory import HeapTrimmer
+    from pipeline.common.precision import bf16_is_fast
+    from pipeline.store.latents import LatentStore
+    from pipeline.store.synthetic import write_random_store
     from policy.env import NavEnv
-    from policy.evaluate_policy import predict
+    from policy.predict import predict
     from policy.model import GASAPolicy, PolicyConfig
     from policy.train import apply_gradients, batch_at, iteration_backward
-    from policy.train_config import TrainConfig
+    from policy.config import TrainConfig
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data-dir", type=Path, default=REPO.parent / "shared" / "data" / "R2R")
@@ -52,7 +52,7 @@ def main() -> None:
         "--dtype",
         choices=("auto", "bf16", "fp32"),
         default="auto",
-        help="compute dtype (auto: bf16 where native, pipeline.precision)",
+        help="compute dtype (auto: bf16 where native, pipeline.common.precision)",
     )
     p.add_argument("--hidden", type=int, default=768, help="policy width (768 = official)")
     p.add_argument("--model", action="store_true", help="also run bench_model at the official shapes")

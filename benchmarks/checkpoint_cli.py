@@ -27,7 +27,7 @@ def fail(message: object) -> NoReturn:
 
 
 def main(doc: str, report: Callable[[Path, Path, Path, str, int, int], dict]) -> None:
-    from pipeline.errors import InputError
+    from pipeline.common.errors import InputError
 
     p = argparse.ArgumentParser(description=doc.splitlines()[0])
     p.add_argument("checkpoints", type=Path, nargs="+")

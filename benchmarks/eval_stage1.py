@@ -18,10 +18,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main() -> None:
-    from pipeline.datadir import DataDir
-    from pipeline.extract_units import make_source
-    from pipeline.navgpt_instruct import read_stage1_records
-    from pipeline.stage1 import (
+    from pipeline.r2r.datadir import DataDir
+    from pipeline.store.units import make_source
+    from pipeline.r2r.navgpt_instruct import read_stage1_records
+    from pipeline.tuning.stage1 import (
         VAL_FILES,
         ViewFeatures,
         bleu4,
@@ -30,7 +30,7 @@ def main() -> None:
         grounding_scores,
         record_targets,
     )
-    from pipeline.vlm import FrozenVLM, resolve_backbone
+    from pipeline.vlm.backbone import FrozenVLM, resolve_backbone
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data-dir", type=Path, default=Path("demo"))

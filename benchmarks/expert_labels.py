@@ -39,7 +39,7 @@ def label_costs(log, states) -> np.ndarray:
 def labels_report(checkpoint: Path, store_path: Path, data_dir: Path, split: str, batch: int, limit: int) -> dict:
     import torch
 
-    from policy.evaluate_policy import open_checkpoint
+    from policy.predict import open_checkpoint
     from policy.rollout import rollout
 
     model, meta, _, episodes, env = open_checkpoint(checkpoint, store_path, data_dir, split, limit=limit)

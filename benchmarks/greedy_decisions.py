@@ -35,8 +35,8 @@ def episode_ends(log, n_episodes: int) -> tuple[np.ndarray, np.ndarray]:
 def decisions_report(checkpoint: Path, store_path: Path, data_dir: Path, split: str, batch: int, limit: int) -> dict:
     import torch
 
-    from policy.evaluate_policy import open_checkpoint
-    from policy.metrics import SUCCESS_M
+    from policy.predict import open_checkpoint
+    from pipeline.r2r.metrics import SUCCESS_M
     from policy.rollout import rollout
 
     model, meta, _, episodes, env = open_checkpoint(checkpoint, store_path, data_dir, split, limit=limit)

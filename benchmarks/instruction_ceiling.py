@@ -55,7 +55,7 @@ SUCCESS_M = 3.0  # R2R's success radius
 def load_world(data_dir: Path) -> tuple[dict, dict]:
     """The demo houses behind a data dir (regenerated from world/stats.json, bit-exact), by scan, and its stats."""
     from pipeline.demo.world import SIZES, make_houses, read_stats
-    from pipeline.errors import InputError
+    from pipeline.common.errors import InputError
 
     stats = read_stats(data_dir)
     if stats is None:
@@ -109,8 +109,8 @@ def departures(house, path: list[int], traj: list[int], heading: float) -> tuple
 
 def first_decision(labeller, ep) -> tuple[bool, float, float]:
     """(is the turn word unique at the start, label reader's expected accuracy among the candidates sharing it,
-    chance there) of one episode (`pipeline.annotations.Episode`); the last two are nan when it is unique."""
-    from pipeline.candidates import viewpoint_candidates
+    chance there) of one episode (`pipeline.r2r.annotations.Episode`); the last two are nan when it is unique."""
+    from pipeline.r2r.candidates import viewpoint_candidates
     from pipeline.demo.language import turn_word, wrap
 
     start, nxt = ep.path[0], ep.path[1]
@@ -140,7 +140,7 @@ def first_decision(labeller, ep) -> tuple[bool, float, float]:
 def departure_report(source: Path, preds, records: list[dict], houses: dict, index: dict) -> dict:
     """`departures` of every prediction (R2R leaderboard format) of one of `records`' paths, as percentages of the
     episodes scored; an InputError names the file and the record when a prediction is not of this split's world."""
-    from pipeline.errors import InputError
+    from pipeline.common.errors import InputError
 
     by_path = {r["path_id"]: r for r in records}
     outcome, nxt, at = Counter(), Counter(), Counter()
@@ -173,7 +173,7 @@ def departure_report(source: Path, preds, records: list[dict], houses: dict, ind
 
 def main() -> None:
     from pipeline.demo.captions import DemoLabeller
-    from pipeline.errors import InputError
+    from pipeline.common.errors import InputError
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data-dir", type=Path, default=REPO / "demo")

@@ -9,7 +9,7 @@ instruction latents; a step counts as grounded when the most similar token is a 
 A policy's cross-attention from a node to the instruction can only find "the pink sofa" by similarity if
 something like this holds after its learned projections; this measures it before any projection.
 
-Second figure, `next_node_top1`: a parameter-free reading of `policy.view_text_match`. At each ground-truth step
+Second figure, `next_node_top1`: a parameter-free reading of `policy.match`. At each ground-truth step
 t of an episode of L tokens, every candidate scores max_j w_j s_cj, with s_cj its contrast similarity to token j
 (minus the candidates' mean) and w_j a Gaussian window around the step's expected place in the instruction,
 (t + 1) / T L, width L / 4, T = the mean number of steps of a training path; the step counts when the top-scoring
@@ -63,7 +63,7 @@ def next_node_hit(views: np.ndarray, text: np.ndarray, step: int, mean_steps: fl
     """Is the candidate with the best windowed contrast similarity (see the module docstring) the target?
 
     text: [L, D] unit instruction latents, `unit_rows(phrase_means(tokens, window))`, computed once per episode."""
-    from policy.view_text_match import contrast_similarity, unit_rows
+    from policy.match import contrast_similarity, unit_rows
 
     sim = contrast_similarity(unit_rows(views.astype(np.float32).mean(1)), text)  # [C, L]
     length = len(text)
@@ -73,12 +73,12 @@ def next_node_hit(views: np.ndarray, text: np.ndarray, step: int, mean_steps: fl
 
 
 def grounding(store_path: Path, data_dir: Path, split: str, backbone: str, limit: int, phrase_window: int = 1) -> dict:
-    from pipeline.candidates import viewpoint_candidates
+    from pipeline.r2r.candidates import viewpoint_candidates
     from pipeline.demo.captions import DemoLabeller
-    from pipeline.errors import InputError
-    from pipeline.store import LatentStore
-    from pipeline.vlm import FrozenVLM, resolve_backbone
-    from policy.view_text_match import phrase_means, unit_rows
+    from pipeline.common.errors import InputError
+    from pipeline.store.latents import LatentStore
+    from pipeline.vlm.backbone import FrozenVLM, resolve_backbone
+    from policy.match import phrase_means, unit_rows
 
     store = LatentStore(store_path)
     store.require_split(split)
@@ -114,7 +114,7 @@ def grounding(store_path: Path, data_dir: Path, split: str, backbone: str, limit
 
 
 def main() -> None:
-    from pipeline.errors import InputError
+    from pipeline.common.errors import InputError
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--store", type=Path, default=REPO / "runs" / "demo" / "latents.zarr")

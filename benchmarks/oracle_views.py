@@ -91,10 +91,10 @@ def write_oracle_store(store: Path, data_dir: Path, out: Path, tmp: Path, seed: 
     `out`; returns the number of facts and words embedded. Raises InputError on bad input."""
     import zarr
 
-    from pipeline.datadir import DataDir
+    from pipeline.r2r.datadir import DataDir
     from pipeline.demo.captions import DemoLabeller
-    from pipeline.errors import InputError
-    from pipeline.store import MANIFEST_FILE, LatentStore
+    from pipeline.common.errors import InputError
+    from pipeline.store.latents import MANIFEST_FILE, LatentStore
 
     if out.exists():
         raise InputError(out, "already exists; choose a new path")
@@ -142,7 +142,7 @@ def write_oracle_store(store: Path, data_dir: Path, out: Path, tmp: Path, seed: 
 
 
 def main() -> None:
-    from pipeline.errors import InputError
+    from pipeline.common.errors import InputError
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument(

@@ -21,7 +21,7 @@ sys.path.insert(0, str(REPO))
 
 
 def vision_only_report(checkpoint: Path, store_path: Path, data_dir: Path, split: str, batch: int, limit: int) -> dict:
-    from policy.evaluate_policy import open_checkpoint, predict, score_predictions
+    from policy.predict import open_checkpoint, predict, score_predictions
 
     model, meta, data, episodes, env = open_checkpoint(checkpoint, store_path, data_dir, split, limit=limit)
     out: dict = {"checkpoint": str(checkpoint), "split": split, "episodes": len(episodes)}

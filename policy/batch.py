@@ -29,7 +29,7 @@ class PanoramaBatch(NamedTuple):
     # not read, see GASAPolicy.encode_panorama's `merged`)
     loc_features: Tensor  # [B, C, 14] `location_features` of each candidate
     mask: Tensor  # [B, C] bool: True = real candidate
-    match: Tensor | None = None  # [B, C, M] `policy.view_text_match` features (PolicyConfig.match_bins > 0)
+    match: Tensor | None = None  # [B, C, M] `policy.match` features (PolicyConfig.match_bins > 0)
 
 
 class GraphBatch(NamedTuple):

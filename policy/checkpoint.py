@@ -27,11 +27,11 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
-from pipeline.errors import InputError
-from pipeline.jsonio import atomic_write_bytes
-from pipeline.store import LatentStore
+from pipeline.common.errors import InputError
+from pipeline.common.jsonio import atomic_write_bytes
+from pipeline.store.latents import LatentStore
 from policy.model import GASAPolicy
-from policy.train_config import TrainConfig
+from policy.config import TrainConfig
 
 FORMAT = "navgpt2-policy/1"
 LAST, BEST, OPT, CONFIG = "last.safetensors", "best.safetensors", "last.opt.pt", "config.json"
@@ -74,7 +74,7 @@ def save_checkpoint(run_dir: Path, model: GASAPolicy, opt: torch.optim.Optimizer
 
 
 def write_config(run_dir: Path, cfg: TrainConfig, store: LatentStore) -> None:
-    from pipeline.jsonio import atomic_write_json
+    from pipeline.common.jsonio import atomic_write_json
 
     atomic_write_json(
         run_dir / CONFIG,

@@ -1,6 +1,6 @@
 """The navigation environment over cached latents: R2R episodes on the scan graphs, observations from the store.
 
-No simulator: candidates come from `pipeline.candidates` (MatterSim + DUET geometry) and each candidate's
+No simulator: candidates come from `pipeline.r2r.candidates` (MatterSim + DUET geometry) and each candidate's
 visual input is the cached latent of the view in which it is seen. The agent starts at the R2R heading snapped
 to the nearest 30 deg (elevation 0); after a move it faces the view in which the target was seen from the
 previous viewpoint (DUET `make_equiv_action`).
@@ -12,15 +12,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.annotations import Episode
-from pipeline.candidates import Candidate, snap_to_view, view_heading_elevation, viewpoint_candidates
-from pipeline.datadir import DataDir
-from pipeline.errors import InputError
-from pipeline.graph import NavGraph
-from pipeline.store import LatentStore
+from pipeline.r2r.annotations import Episode
+from pipeline.r2r.candidates import Candidate, snap_to_view, view_heading_elevation, viewpoint_candidates
+from pipeline.r2r.datadir import DataDir
+from pipeline.common.errors import InputError
+from pipeline.r2r.graph import NavGraph
+from pipeline.store.latents import LatentStore
 from policy.byte_cache import ByteCache
 from policy.graph_map import GraphMap
-from policy.view_text_match import phrase_means, unit_rows
+from policy.match import phrase_means, unit_rows
 
 UNIT_CACHE_BYTES = 256 << 20  # per cache of NavEnv: the views' and the instructions' unit vectors
 
@@ -91,7 +91,7 @@ class NavEnv:
 
     def unit_views(self, rows: np.ndarray) -> np.ndarray:
         """[n, d] float32 unit vectors of the views' latents pooled over their 32 tokens (zeros when blind),
-        cached per store row: the view side of `policy.view_text_match`."""
+        cached per store row: the view side of `policy.match`."""
         if not len(rows):
             return np.zeros((0, self.store.d_model), dtype=np.float32)
         keys = [int(r) for r in rows]
@@ -107,7 +107,7 @@ class NavEnv:
 
     def unit_instruction(self, ep: Episode, window: int = 1) -> np.ndarray:
         """[L, d] float32 unit vectors of the instruction's token latents, each first averaged with its neighbours
-        over `window` tokens (`policy.view_text_match.phrase_means`), cached per instruction."""
+        over `window` tokens (`policy.match.phrase_means`), cached per instruction."""
         return self._unit_text.get(
             (ep.instr_id, window), lambda: unit_rows(phrase_means(self.store.instruction_latents(ep.instr_id), window))
         )

@@ -9,7 +9,7 @@ Three calls per episode/step, so that nothing unchanging is recomputed:
 - `encode_panorama` per step: the current candidates' view tokens merged into one vector each (NavGPT-2
   `ImageEmbeddings.forward_per_step`, `llm_token_merge='linear'`), plus location features, then a 2-layer
   pre-LN transformer over the candidates. Optionally (`match_bins` > 0, off as in the paper) plus the
-  parameter-free view-instruction match features of `policy.view_text_match`, or those alone (`match_only`).
+  parameter-free view-instruction match features of `policy.match`, or those alone (`match_only`).
 - `score_nodes` per step: DUET's global branch (node + step + position embedding; cross-modal graph layers
   with graph-aware self-attention `w * dist_m + b`; `ClsPrediction` head), optionally fused with DUET's
   local branch (`dynamic_fusion`, NavGPT-2 `fusion != 'global'`).
@@ -42,7 +42,7 @@ from policy.layers import (
     packed,
     padded,
 )
-from policy.view_text_match import match_dim
+from policy.match import match_dim
 
 ABLATIONS = ("full", "no-policy")
 ATTENTION_KERNELS = ("math", "sdpa")
@@ -62,7 +62,7 @@ class PolicyConfig:
     ablation: str = "full"  # "full" | "no-policy": Table 5 "w/o policy model" (NavGPT-2 single_action_head)
     dynamic_fusion: bool = False  # DUET local branch + learned global/local fusion (the official XL log used it)
     attention: str = "math"  # attention kernel: "math" (explicit softmax) | "sdpa"
-    match_bins: int = 0  # > 0: add `policy.view_text_match` features with this many instruction bins (0 = paper)
+    match_bins: int = 0  # > 0: add `policy.match` features with this many instruction bins (0 = paper)
     match_only: bool = False  # the views enter through the match features alone (no learned view-latent embedding)
     match_window: int = 1  # > 1: match views to means of this many instruction tokens (`phrase_means`)
 
@@ -353,7 +353,7 @@ class PolicyFlops(NamedTuple):
 
 def policy_flops(cfg: PolicyConfig, d_llm: int, batch: int, n_cand: int, n_tokens: int, n_nodes: int) -> PolicyFlops:
     """Analytic forward matmul FLOPs of GASAPolicy at padded sizes: equal to torch's FlopCounterMode count of each
-    call when no row is padding (tests/test_policy_model.py)."""
+    call when no row is padding (tests/policy/test_model.py)."""
     h, f, bt = cfg.hidden, cfg.ffn, batch
 
     def layer(tokens: int, keys_self: int, keys_cross: int, cross: bool) -> int:  # one GraphLayer/PanoLayer

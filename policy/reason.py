@@ -4,7 +4,7 @@ the decision with the paper's joint prompt; measure how often the explanation ag
 The paper (Sec. 4.3, Fig. 1) shows the reasoning but notes that it is not synchronised with the policy and does
 not measure their agreement; we report it per step and overall. The policy acts on the cached latents exactly as
 in `navgpt2 evaluate`; the reasoning re-encodes the candidate views online with the instruction-aware Q-former
-(`pipeline.reasoner`), so it needs the backbone and an image source (demo renders or real view images).
+(`pipeline.vlm.reasoner`), so it needs the backbone and an image source (demo renders or real view images).
 """
 
 from __future__ import annotations
@@ -22,15 +22,15 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.candidates import view_heading_elevation
-from pipeline.datadir import DataDir
-from pipeline.errors import InputError
-from pipeline.jsonio import atomic_write_bytes
-from pipeline.store import LatentStore
+from pipeline.r2r.candidates import view_heading_elevation
+from pipeline.r2r.datadir import DataDir
+from pipeline.common.errors import InputError
+from pipeline.common.jsonio import atomic_write_bytes
+from pipeline.store.latents import LatentStore
 from policy.checkpoint import load_policy
 from policy.env import NavEnv
-from policy.evaluate import score_trajectories
-from policy.predictions import flatten_trajectory
+from pipeline.r2r.scoring import score_trajectories
+from pipeline.r2r.predictions import flatten_trajectory
 from policy.rollout import rollout
 
 log = logging.getLogger(__name__)
@@ -134,10 +134,10 @@ def _episodes(data: DataDir, store: LatentStore, instr_ids: list[str] | None, sp
 
 def run_reason(cfg: ReasonConfig, instr_ids: list[str] | None = None, split: str | None = None, limit: int = 0,
                echo=print) -> ReasonReport:  # fmt: skip
-    from pipeline import vlm as vlm_mod
-    from pipeline.extract_units import make_source
-    from pipeline.prompts import direction_word
-    from pipeline.reasoner import GenerationConfig, agreement, commitment, reason_step
+    from pipeline.vlm import backbone as vlm_mod
+    from pipeline.store.units import make_source
+    from pipeline.vlm.prompts import direction_word
+    from pipeline.vlm.reasoner import GenerationConfig, agreement, commitment, reason_step
 
     store, data = LatentStore(cfg.store), DataDir(cfg.data_dir)
     model, meta = load_policy(cfg.checkpoint, store)
@@ -207,7 +207,7 @@ def run_reason(cfg: ReasonConfig, instr_ids: list[str] | None = None, split: str
 
 
 def _grounding(labeller, scan: str, vp: str, target: str, text: str) -> str:
-    from pipeline.grounding import grounding
+    from pipeline.tuning.grounding import grounding
 
     g = grounding(text, labeller.target_words(scan, vp, target))
     return "decision" if g.decision else "elsewhere" if g.anywhere else "no"

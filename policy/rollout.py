@@ -35,10 +35,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from pipeline.annotations import Episode
-from pipeline.candidates import view_heading_elevation
-from pipeline.precision import bf16_is_fast
-from pipeline.store import N_QUERY
+from pipeline.r2r.annotations import Episode
+from pipeline.r2r.candidates import view_heading_elevation
+from pipeline.common.precision import bf16_is_fast
+from pipeline.store.latents import N_QUERY
 from policy.batch import (
     LOC_DIM,
     POSE_DIM,
@@ -50,7 +50,7 @@ from policy.batch import (
 )
 from policy.env import EpisodeState, NavEnv, expert_action
 from policy.model import GASAPolicy, PolicyConfig
-from policy.view_text_match import match_features
+from policy.match import match_features
 
 FEEDBACKS = ("teacher", "sample", "expl_sample", "argmax")
 MAX_STEPS = 15  # DUET / NavGPT-2 max_action_len for R2R
@@ -115,7 +115,7 @@ def _observations(env: NavEnv, states: list[EpisodeState]):
 
 
 def _matches(env: NavEnv, states: list[EpisodeState], rows: list[np.ndarray], step: int, cfg: PolicyConfig):
-    """`policy.view_text_match` features [c, M] of each state's candidates at decision `step` (None if off)."""
+    """`policy.match` features [c, M] of each state's candidates at decision `step` (None if off)."""
     if not cfg.match_bins:
         return None
     return [match_features(env.unit_views(r), env.unit_instruction(st.episode, cfg.match_window), step, cfg.match_bins)
@@ -226,7 +226,7 @@ def rollout(
     The whole rollout runs inside ONE autocast region: autocast caches the bf16 copy of every weight for the
     region, so each weight is cast once per rollout (and its gradient copied back once) instead of at every
     step; per-step casts and grad copies of the ~47M weights were a quarter of the training time. `bf16` None =
-    where bf16 is native (`pipeline.precision`).
+    where bf16 is native (`pipeline.common.precision`).
     """
     if feedback not in FEEDBACKS:
         raise ValueError(f"rollout: feedback must be one of {FEEDBACKS}, got {feedback!r}")
@@ -390,7 +390,7 @@ class ViewEmbeddingCache:
 
     The token merge reads only the view, so with fixed weights in eval mode (no feature dropout) it is a function
     of the row. A cache is valid for one model, env (blind or not) and dtype, the rows being its only key:
-    `policy.evaluate_policy.predict` keeps one per call. A merge costs 100 MFLOPs per view at XL width, and an
+    `policy.predict.predict` keeps one per call. A merge costs 100 MFLOPs per view at XL width, and an
     evaluation meets each view several times: the same viewpoints recur from episode to episode (and within one,
     when the agent comes back), 4.4 sightings per merged view over 256 XL val_unseen episodes of an untrained
     policy. A hit also skips the store read of the view's [32, d] latents. The table is [n, H] in the merge's

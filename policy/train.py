@@ -34,12 +34,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.annotations import Episode
-from pipeline.datadir import DataDir
-from pipeline.errors import InputError
-from pipeline.jsonio import atomic_write_bytes
-from pipeline.memory import HeapTrimmer
-from pipeline.store import LatentStore
+from pipeline.r2r.annotations import Episode
+from pipeline.r2r.datadir import DataDir
+from pipeline.common.errors import InputError
+from pipeline.common.jsonio import atomic_write_bytes
+from pipeline.common.memory import HeapTrimmer
+from pipeline.store.latents import LatentStore
 from policy.checkpoint import (
     BEST,
     LAST,
@@ -52,11 +52,11 @@ from policy.checkpoint import (
     write_config,
 )
 from policy.env import NavEnv
-from policy.evaluate_policy import predict, score_predictions
-from policy.metrics import METRIC_KEYS
+from policy.predict import predict, score_predictions
+from pipeline.r2r.metrics import METRIC_KEYS
 from policy.model import GASAPolicy
 from policy.rollout import DecisionLog, RolloutResult, decisions_loss, rollout
-from policy.train_config import TrainConfig
+from policy.config import TrainConfig
 
 log = logging.getLogger(__name__)
 METRICS_FILE, CURVE_FILE = "metrics.jsonl", "learning_curve.png"
@@ -406,7 +406,7 @@ def train_policy(
                     model, env, (bs[0], bs[-1]), phase, mask_geometry=it <= cfg.sap_warmup
                 )
                 apply_gradients(model, opt, cfg.grad_clip)
-                trim()  # the iteration's freed activations, once RSS has crept (pipeline/memory.py)
+                trim()  # the iteration's freed activations, once RSS has crept (pipeline/common/memory.py)
                 episodes += n
                 loop["loss_sum"] += last_loss
                 loop["loss_n"] += 1

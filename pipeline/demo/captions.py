@@ -12,8 +12,8 @@ from collections import Counter
 from pathlib import Path
 from typing import NamedTuple
 
-from pipeline.candidates import view_heading_elevation, viewpoint_candidates
-from pipeline.datadir import DataDir
+from pipeline.r2r.candidates import view_heading_elevation, viewpoint_candidates
+from pipeline.r2r.datadir import DataDir
 from pipeline.demo.geometry import cast
 from pipeline.demo.render import DemoRenderer, camera_rays
 
@@ -65,7 +65,7 @@ class ViewLabels(NamedTuple):
 
     def facts(self) -> tuple[str, ...]:
         """Each thing the view shows as an instruction would name it ("the kitchen", "the red table"): the texts the
-        tiny VLM's view latents are aligned with (`pipeline.tiny_pretrain.alignment_loss`)."""
+        tiny VLM's view latents are aligned with (`pipeline.tuning.tiny_pretrain.alignment_loss`)."""
         return tuple(lead.phrase() for lead in self.leads) + tuple(f"the {o}" for o in self.objects)
 
 

@@ -12,11 +12,11 @@ from functools import cached_property
 import networkx as nx
 import numpy as np
 
-from pipeline.candidates import scan_candidates
-from pipeline.connectivity import Connectivity
+from pipeline.r2r.candidates import scan_candidates
+from pipeline.r2r.connectivity import Connectivity
 from pipeline.demo.geometry import Scene, build_scene
 from pipeline.demo.language import Segment, instructions, segments
-from pipeline.graph import NavGraph, build_graph
+from pipeline.r2r.graph import NavGraph, build_graph
 
 MIN_VPS, MAX_VPS = 4, 7
 MIN_DIST_M, MAX_DIST_M = 5.0, 20.0

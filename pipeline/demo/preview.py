@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.candidates import view_heading_elevation
+from pipeline.r2r.candidates import view_heading_elevation
 from pipeline.demo.render import DemoRenderer
 
 

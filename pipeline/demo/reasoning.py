@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from pipeline.candidates import relative_heading
+from pipeline.r2r.candidates import relative_heading
 from pipeline.demo.episodes import House, PathRecord
 from pipeline.demo.geometry import object_visible
 from pipeline.demo.language import articles, object_name, travel_headings, wrap

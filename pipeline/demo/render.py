@@ -1,4 +1,4 @@
-"""A numpy first-person renderer of demo worlds, usable as `pipeline.images.RendererSource(DemoRenderer(dir))`.
+"""A numpy first-person renderer of demo worlds, usable as `pipeline.store.images.RendererSource(DemoRenderer(dir))`.
 
 Pinhole camera at the viewpoint's pose centre, vertical FOV 60 deg (as MatterSim), heading clockwise from +y,
 elevation positive up. Flat colours per room type and object, darkened by face orientation and distance:
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.demo.geometry import FAR_M, Scene, build_scene, cast, nearby_rooms
-from pipeline.jsonio import read_json
+from pipeline.common.jsonio import read_json
 
 RENDER_VERSION = "demo-render-1"
 VFOV_RAD = math.radians(60.0)

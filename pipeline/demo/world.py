@@ -21,7 +21,7 @@ from pipeline.demo.episodes import House, PathRecord, plausible_share, r2r_recor
 from pipeline.demo.layout import furnish, make_house
 from pipeline.demo.reasoning import stage1_records
 from pipeline.demo.viewpoints import connectivity_records, edges_of, place_viewpoints
-from pipeline.errors import InputError
+from pipeline.common.errors import InputError
 
 log = logging.getLogger(__name__)
 WORLD_VERSION = 1

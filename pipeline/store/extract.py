@@ -1,0 +1,347 @@
+"""`navgpt2 extract`: run the frozen VLM once over every candidate view and instruction of a split, into zarr.
+
+The job is cut into units, one per zarr chunk (a chunk of view rows or of instruction-token rows). A unit is a
+pure function of the plan, so it can run in this process or on any dask worker, be re-run after a crash, and
+always write the same bytes into its own chunk: workers never share a chunk, so no locking is needed.
+
+Order of writes (why a SIGKILL at any moment is safe):
+1. `_pending.json` (atomic) and the `pending` root attribute: from here on readers refuse the store;
+2. arrays resized and the key tables of the new rows written (idempotent);
+3. units whose `done` flag is unset are computed; each writes its chunk, then its flag (chunks are atomic);
+4. manifest updated and `pending` removed, then metadata consolidated.
+Re-running the same command finds `_pending.json`, redoes (2) and continues (3).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from pipeline.r2r.candidates import viewpoint_candidates
+from pipeline.r2r.datadir import DataDir
+from pipeline.common.errors import InputError
+from pipeline.common.jsonio import atomic_write_json, read_json
+from pipeline.store.provenance import backbone_fingerprint, code_version, file_sha256
+from pipeline.common.precision import default_compute_dtype
+from pipeline.vlm.prompts import INSTRUCTION_TEMPLATE, VIEW_QUERY, view_prompt
+from pipeline.store.latents import (
+    IDENTITY_KEYS,
+    MANIFEST_FILE,
+    N_QUERY,
+    SCHEMA_VERSION,
+    STORAGE_DTYPE,
+    token_chunk_rows,
+    view_chunk_rows,
+)
+
+log = logging.getLogger(__name__)
+PENDING_FILE = "_pending.json"
+KEY_CHUNK = 1 << 16
+DTYPES = ("auto", "bf16", "fp32")
+
+
+@dataclass(frozen=True)
+class ExtractConfig:
+    split: str  # annotation split whose scans and instructions are extracted
+    data_dir: Path  # R2R-layout data dir
+    store: Path  # zarr store to create or extend
+    backbone: str = "tiny"  # preset name from manifests/backbones.json
+    backbone_path: Path | None = None  # local HF directory of a real backbone (else the HF cache, offline)
+    images: str = "demo"  # "demo" (render the demo world) | image dir | features .h5/.hdf5 | features .lmdb
+    workers: int = 0  # 0: this process; N: a dask LocalCluster of N single-thread workers
+    scheduler: str | None = None  # address of an existing dask scheduler (multi-GPU, multi-node)
+    device: str = "cpu"  # "cpu" | "cuda"
+    # compute dtype of the frozen VLM; "auto" = the existing store's, else bf16 where it is native (AMX-BF16,
+    # CUDA) and fp32 elsewhere (pipeline.common.precision); the manifest records the resolved one (`resolved_dtype`).
+    # Latents are stored as float16 either way
+    dtype: str = "auto"
+    batch_size: int = 64  # views or instructions per forward pass
+    query_text: str = VIEW_QUERY  # fixed Q-former text input for view latents
+
+    def __post_init__(self) -> None:
+        if self.workers < 0:
+            raise InputError("--workers", f"expected >= 0, got {self.workers}")
+        if self.batch_size <= 0:
+            raise InputError("--batch-size", f"expected a positive number, got {self.batch_size}")
+        if self.dtype not in DTYPES:
+            raise InputError("--dtype", f"expected one of {', '.join(DTYPES)}, got {self.dtype!r}")
+        if self.device not in ("cpu", "cuda"):
+            raise InputError("--device", f"expected cpu or cuda, got {self.device!r}")
+
+
+class Unit(NamedTuple):
+    kind: str  # "views" | "tokens"
+    chunk: int
+
+
+@dataclass
+class ExtractSummary:
+    split: str
+    new_views: int
+    new_instructions: int
+    new_tokens: int
+    n_views: int
+    n_instructions: int
+    n_tokens: int
+    store_bytes: int
+    seconds: float
+    units: int
+    resumed: bool = False
+    notes: list[str] = field(default_factory=list)
+
+    def paragraph(self) -> str:
+        rate = self.new_views / self.seconds if self.seconds > 0 else 0.0
+        return (
+            f"extract {self.split}: {self.new_views} new views and {self.new_instructions} new instructions "
+            f"({self.new_tokens} tokens) in {self.seconds:.1f} s ({rate:.0f} views/s, {self.units} units"
+            f"{', resumed' if self.resumed else ''}); the store now holds {self.n_views} views and "
+            f"{self.n_instructions} instructions ({self.n_tokens} tokens), {self.store_bytes / 1e6:.1f} MB on disk."
+        )
+
+
+def split_views(data: DataDir, split: str) -> list[tuple[str, str, int]]:
+    """(scan, viewpoint, view_index) of every distinct candidate view of every scan the split uses."""
+    scans = sorted({ep.scan for ep in data.episodes(split)})
+    keys = []
+    for scan in scans:
+        g = data.graph(scan)
+        for vp in g.viewpoints:
+            keys.extend((scan, vp, ix) for ix in sorted({c.view_index for c in viewpoint_candidates(g, vp)}))
+    return keys
+
+
+def _open_rw(path: Path):
+    import zarr
+
+    return zarr.open_group(path, mode="r+", use_consolidated=False)
+
+
+def _create_store(path: Path, d_model: int) -> None:
+    import zarr
+
+    g = zarr.open_group(path, mode="w-")
+    vc, tc = view_chunk_rows(d_model), token_chunk_rows(d_model)
+    g.create_array("views/latents", shape=(0, N_QUERY, d_model), chunks=(vc, N_QUERY, d_model), dtype=STORAGE_DTYPE)
+    for name, dtype in (("views/scan", str), ("views/viewpoint", str), ("instructions/instr_id", str)):
+        g.create_array(name, shape=(0,), chunks=(KEY_CHUNK,), dtype=dtype)
+    g.create_array("views/view_index", shape=(0,), chunks=(KEY_CHUNK,), dtype="uint8")
+    g.create_array("views/done", shape=(0,), chunks=(1,), dtype="uint8")
+    g.create_array("instructions/latents", shape=(0, d_model), chunks=(tc, d_model), dtype=STORAGE_DTYPE)
+    g.create_array("instructions/offsets", shape=(1,), chunks=(KEY_CHUNK,), dtype="int64")
+    g.create_array("instructions/done", shape=(0,), chunks=(1,), dtype="uint8")
+
+
+def resolved_dtype(cfg: ExtractConfig, old_manifest: dict | None) -> str:
+    """`cfg.dtype`, with "auto" resolved: the compute dtype of the store being extended (`old_manifest`, so a
+    store begun on a machine with native bf16 can be finished on one without), else `default_compute_dtype`."""
+    if cfg.dtype != "auto":
+        return cfg.dtype
+    old = (old_manifest or {}).get("compute_dtype")
+    return old if old in DTYPES[1:] else default_compute_dtype(cfg.device)
+
+
+def _identity(cfg: ExtractConfig, backbone_dir: Path, source_fp: dict) -> dict:
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "backbone": backbone_fingerprint(backbone_dir, cfg.backbone),
+        "prompts": {"view": view_prompt(), "instruction": INSTRUCTION_TEMPLATE, "qformer_query": cfg.query_text},
+        "compute_dtype": cfg.dtype,
+        "image_source": source_fp,
+    }
+
+
+def _check_identity(store: Path, old: dict, new: dict) -> None:
+    for k in IDENTITY_KEYS:
+        if old.get(k) != new.get(k):
+            raise InputError(
+                store,
+                f"store was extracted with another {k} ({json.dumps(old.get(k))[:120]}); use a new --store for {json.dumps(new.get(k))[:120]}",
+                field=k,
+            )
+
+
+def _make_plan(cfg: ExtractConfig, data: DataDir, group, identity: dict, backbone_dir: Path) -> dict:
+    from pipeline.vlm import backbone as vlm
+
+    have_views = set(
+        zip(
+            group["views/scan"][:].tolist(),
+            group["views/viewpoint"][:].tolist(),
+            group["views/view_index"][:].tolist(),
+            strict=True,
+        )
+    )
+    have_instr = set(group["instructions/instr_id"][:].tolist())
+    new_views = [k for k in split_views(data, cfg.split) if k not in have_views]
+    new_instr = [(ep.instr_id, ep.instruction) for ep in data.episodes(cfg.split) if ep.instr_id not in have_instr]
+    lengths = vlm.instruction_token_counts(backbone_dir, [t for _, t in new_instr]) if new_instr else []
+    n_views0 = int(group["views/latents"].shape[0])
+    offsets0 = group["instructions/offsets"][:]
+    return {
+        "split": cfg.split,
+        "identity": identity,
+        "epoch": int((dict(group.attrs).get("manifest") or {}).get("extractions", 0)) + 1,
+        "views_before": n_views0,
+        "views": [list(k) for k in new_views],
+        "tokens_before": int(offsets0[-1]),
+        "instructions_before": len(offsets0) - 1,
+        "instructions": [[i, t, int(n)] for (i, t), n in zip(new_instr, lengths, strict=True)],
+    }
+
+
+def _pending_units(group, plan: dict) -> list[Unit]:
+    """Resize arrays, write the new rows' keys (idempotent) and list the units not yet done in this epoch.
+
+    A unit's `done` flag holds the epoch (extension number) that wrote it, so the chunk that already held rows
+    before this extension (flag = an older epoch) is redone for its new rows, and chunks finished before a
+    crash (flag = this epoch) are not.
+    """
+    v0, views = plan["views_before"], plan["views"]
+    t0, instr = plan["tokens_before"], plan["instructions"]
+    i0, epoch = plan["instructions_before"], plan["epoch"]
+    n_views = v0 + len(views)
+    n_tok = t0 + sum(n for _, _, n in instr)
+    lat, tok = group["views/latents"], group["instructions/latents"]
+    lat.resize((n_views, *lat.shape[1:]))
+    tok.resize((n_tok, tok.shape[1]))
+    for name, col in (("views/scan", 0), ("views/viewpoint", 1), ("views/view_index", 2)):
+        arr = group[name]
+        arr.resize((n_views,))
+        if views:
+            values = [k[col] for k in views]
+            arr[v0:n_views] = np.array(values, dtype=np.uint8) if col == 2 else np.array(values)
+    ids, offs = group["instructions/instr_id"], group["instructions/offsets"]
+    ids.resize((i0 + len(instr),))
+    offs.resize((i0 + len(instr) + 1,))
+    if instr:
+        ids[i0:] = np.array([i for i, _, _ in instr])
+        offs[i0 + 1 :] = t0 + np.cumsum([n for _, _, n in instr])
+    units = []
+    for kind, done, lo, hi, cs in (
+        ("views", "views/done", v0, n_views, lat.chunks[0]),
+        ("tokens", "instructions/done", t0, n_tok, tok.chunks[0]),
+    ):
+        flags = group[done]
+        n_chunks = -(-hi // cs)
+        flags.resize((n_chunks,))
+        if hi > lo:
+            state = flags[:]
+            units.extend(Unit(kind, c) for c in range(lo // cs, n_chunks) if state[c] != epoch)
+    return units
+
+
+def _remove_stale_partials(store: Path) -> None:
+    """Delete the temporary files (`KEY.<uuid>.partial`) zarr's LocalStore writes before its atomic rename, which a
+    writer killed mid-write leaves behind: without this a resumed store held one more (empty) file than an
+    uninterrupted one. Called at finalize, while the store is still pending and every unit has finished, so no
+    write is in flight."""
+    for path in store.rglob("*.partial"):
+        path.unlink(missing_ok=True)
+
+
+def _finalize(
+    store: Path, group, plan: dict, cfg: ExtractConfig, data: DataDir, old: dict | None, identity: dict
+) -> dict:
+    """Record the split in the manifest, drop `pending`, consolidate; the manifest is also written as JSON."""
+    import zarr
+
+    _remove_stale_partials(store)
+    manifest = dict(old) if old else {**identity, "splits": [], "inputs": {}, "extractions": 0}
+    manifest.update(identity)
+    splits = list(manifest.get("splits", []))
+    if cfg.split not in splits:
+        splits.append(cfg.split)
+    inputs = dict(manifest.get("inputs", {}))
+    inputs[f"annotations/R2R_{cfg.split}.json"] = file_sha256(data.annotation_path(cfg.split))[:16]
+    for scan in sorted({ep.scan for ep in data.episodes(cfg.split)}):
+        inputs[f"connectivity/{scan}"] = file_sha256(data.connectivity_path(scan))[:16]
+    manifest.update(
+        splits=splits,
+        inputs=dict(sorted(inputs.items())),
+        extractions=plan["epoch"],
+        storage_dtype=STORAGE_DTYPE,
+        n_query=N_QUERY,
+        shapes={
+            "views/latents": list(group["views/latents"].shape),
+            "instructions/latents": list(group["instructions/latents"].shape),
+        },
+        code_version=code_version(),
+    )
+    attrs = dict(group.attrs)
+    attrs.pop("pending", None)
+    attrs["manifest"] = manifest
+    group.attrs.put(attrs)  # one write of zarr.json: a kill never leaves the manifest half-replaced
+    atomic_write_json(store / MANIFEST_FILE, manifest)
+    zarr.consolidate_metadata(store)
+    return manifest
+
+
+def run_extract(cfg: ExtractConfig) -> ExtractSummary:
+    from pipeline.vlm import backbone as vlm
+    from pipeline.store.units import WorkerContext, run_units, source_fingerprint
+
+    t_start = time.perf_counter()
+    data = DataDir(cfg.data_dir)
+    data.episodes(cfg.split)  # validate the split before touching the store
+    backbone_dir = vlm.resolve_backbone(cfg.backbone, cfg.backbone_path)
+    store = cfg.store
+    if store.exists() and not (store / "zarr.json").is_file():
+        raise InputError(store, "exists but is not a zarr store; choose another --store")
+    group = _open_rw(store) if store.exists() else None
+    old_manifest = dict(group.attrs).get("manifest") if group is not None else None
+    cfg = dataclasses.replace(cfg, dtype=resolved_dtype(cfg, old_manifest))
+    identity = _identity(cfg, backbone_dir, source_fingerprint(cfg.images, cfg.data_dir))
+    if group is None:
+        _create_store(store, identity["backbone"]["d_model"])
+        group = _open_rw(store)
+    if old_manifest:
+        _check_identity(store, old_manifest, identity)
+    pending_path = store / PENDING_FILE
+    resumed = pending_path.is_file()
+    if resumed:
+        plan = read_json(pending_path)
+        if plan.get("split") != cfg.split or plan.get("identity") != identity:
+            raise InputError(
+                pending_path,
+                f"an interrupted extraction of split {plan.get('split')!r} with other settings; re-run that command first",
+            )
+    else:
+        plan = _make_plan(cfg, data, group, identity, backbone_dir)
+        atomic_write_json(pending_path, plan, indent=None)
+        group.attrs["pending"] = cfg.split
+    units = _pending_units(group, plan)
+    ctx = WorkerContext(
+        store=str(store),
+        backbone_dir=str(backbone_dir),
+        dtype=cfg.dtype,
+        device=cfg.device,
+        images=cfg.images,
+        data_dir=str(cfg.data_dir),
+        query_text=cfg.query_text,
+        batch_size=cfg.batch_size,
+    )
+    n_new_views = len(plan["views"])
+    run_units(units, ctx, workers=cfg.workers, scheduler=cfg.scheduler, total_views=n_new_views)
+    _finalize(store, group, plan, cfg, data, old_manifest, identity)
+    pending_path.unlink(missing_ok=True)
+    g = _open_rw(store)
+    return ExtractSummary(
+        split=cfg.split,
+        new_views=n_new_views,
+        new_instructions=len(plan["instructions"]),
+        new_tokens=sum(n for _, _, n in plan["instructions"]),
+        n_views=int(g["views/latents"].shape[0]),
+        n_instructions=int(g["instructions/instr_id"].shape[0]),
+        n_tokens=int(g["instructions/latents"].shape[0]),
+        store_bytes=sum(p.stat().st_size for p in store.rglob("*") if p.is_file()),
+        seconds=time.perf_counter() - t_start,
+        units=len(units),
+        resumed=resumed,
+    )

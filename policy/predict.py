@@ -1,0 +1,108 @@
+"""Greedy evaluation of a policy over a split: R2R leaderboard trajectories, scored by `pipeline.r2r.scoring`.
+
+The metrics come from `score_trajectories`, the same code as `navgpt2 evaluate --predictions`, so a
+checkpoint's numbers and those of its written predictions file always agree.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import NamedTuple
+
+import torch
+
+from pipeline.r2r.annotations import Episode
+from pipeline.r2r.datadir import DataDir
+from pipeline.common.jsonio import atomic_write_json
+from pipeline.store.latents import LatentStore
+from policy.checkpoint import CheckpointMeta, load_policy
+from policy.env import NavEnv
+from pipeline.r2r.scoring import Report, score_trajectories
+from policy.model import GASAPolicy
+from pipeline.r2r.predictions import flatten_trajectory
+from policy.rollout import MAX_STEPS, ViewEmbeddingCache, rollout
+
+
+@torch.no_grad()
+def predict(
+    model: GASAPolicy, env: NavEnv, episodes: list[Episode], *, batch_size: int = 16, bf16: bool | None = None,
+    max_steps: int = MAX_STEPS, mask_geometry: bool = False, geometry_ensemble: bool = False,
+) -> list[dict]:  # fmt: skip
+    """Leaderboard-format trajectories of greedy rollouts, `batch_size` episodes stepping together (`bf16` None =
+    where bf16 is native, `pipeline.common.precision`), in the order of `episodes`.
+
+    Batches are formed scan by scan (a stable sort; R2R files interleave scans), so a batch reads the store
+    chunks of one or two scans and the store's LRU cache holds a split's working set of any size. A greedy
+    rollout of an episode does not depend on its batch-mates (padding is masked; tests check it). The views'
+    token merge is computed once per view for the whole call (`policy.rollout.ViewEmbeddingCache`).
+    `mask_geometry`: the policy reads no location features (`policy.rollout.rollout`), a diagnostic;
+    `geometry_ensemble`: it acts on the mean of its log-probabilities with and without them (`rollout`).
+    """
+    was_training = model.training
+    model.eval()
+    order = sorted(range(len(episodes)), key=lambda i: episodes[i].scan)
+    out: list[dict | None] = [None] * len(episodes)
+    view_cache = ViewEmbeddingCache()  # the weights are fixed for this call
+    for k in range(0, len(order), batch_size):
+        idx = order[k : k + batch_size]
+        res = rollout(model, env, [episodes[i] for i in idx], "argmax", max_steps=max_steps, bf16=bf16,
+                      mask_geometry=mask_geometry, geometry_ensemble=geometry_ensemble,
+                      view_cache=view_cache)  # fmt: skip
+        for i, traj in zip(idx, res.trajectories(), strict=True):
+            out[i] = traj
+    model.train(was_training)
+    return out  # type: ignore[return-value]
+
+
+def score_predictions(split: str, predictions: list[dict], episodes: list[Episode], data: DataDir) -> Report:
+    trajectories = {
+        p["instr_id"]: flatten_trajectory(p["trajectory"], Path("<rollout>"), p["instr_id"]) for p in predictions
+    }
+    return score_trajectories(split, trajectories, episodes, data)
+
+
+class OpenedCheckpoint(NamedTuple):
+    model: GASAPolicy  # in eval mode
+    meta: CheckpointMeta
+    data: DataDir
+    episodes: list[Episode]
+    env: NavEnv
+
+
+def open_checkpoint(checkpoint: str | Path, store: str | Path, data_dir: str | Path, split: str,
+                    blind: bool | None = None, limit: int = 0) -> OpenedCheckpoint:  # fmt: skip
+    """A checkpoint with the store it must fit and the split's episodes, ready for greedy rollouts; every bad input
+    is an InputError. `blind` None = as trained; `limit` > 0 keeps the first `limit` episodes."""
+    latents = LatentStore(store)
+    latents.require_split(split)
+    model, meta = load_policy(checkpoint, latents)
+    data = DataDir(data_dir)
+    episodes = data.episodes(split)[: limit or None]
+    env = NavEnv(data, latents, blind=meta.train.blind if blind is None else blind)
+    return OpenedCheckpoint(model.eval(), meta, data, episodes, env)
+
+
+def evaluate_checkpoint(
+    checkpoint: str | Path,
+    store: str | Path,
+    data_dir: str | Path,
+    split: str,
+    blind: bool | None = None,
+    out_dir: str | Path | None = None,
+    batch_size: int = 16,
+    limit: int = 0,
+    geometry_ensemble: bool | None = None,
+) -> Report:
+    """Greedy rollouts of a checkpoint over `split`; writes `{split}_predictions.json` and `{split}_metrics.json`
+    into `out_dir` when given. `blind` and `geometry_ensemble` None = as trained (`TrainConfig`). `limit` > 0
+    keeps the first `limit` episodes."""
+    model, meta, data, episodes, env = open_checkpoint(checkpoint, store, data_dir, split, blind, limit)
+    ensemble = meta.train.geometry_ensemble if geometry_ensemble is None else geometry_ensemble
+    preds = predict(model, env, episodes, batch_size=batch_size, bf16=meta.train.bf16, max_steps=meta.train.max_steps,
+                    geometry_ensemble=ensemble)  # fmt: skip
+    report = score_predictions(split, preds, episodes, data)
+    if out_dir is not None:
+        out = Path(out_dir)
+        atomic_write_json(out / f"{split}_predictions.json", preds, indent=None)
+        atomic_write_json(out / f"{split}_metrics.json", report.to_json())
+    return report

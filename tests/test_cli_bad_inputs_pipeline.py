@@ -1,0 +1,724 @@
+"""A corpus of bad inputs, each run through the real CLI: exit code 2, one line on stderr naming the file, no
+traceback, and nothing written. Reader-side store cases (no command reads a store yet) use the Python API.
+
+Every case builds its own inputs in `tmp_path`; `Case.output` is the file the command would have written, which
+must not appear. A case may instead leave `Case.store` behind: an extraction that fails inside a unit keeps its
+store in the pending state, and a reader must refuse it.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import pytest
+from conftest import LINE_EDGES, LINE_NODES, write_feature_world, write_scan
+from typer.testing import CliRunner
+
+from cli import app
+from pipeline.common.errors import InputError
+from pipeline.store.latents import LatentStore
+
+
+class Case(NamedTuple):
+    args: list[str]  # CLI arguments
+    bad: str  # the file (or option) the message must name
+    keyword: str  # regex the message must match (what was wrong)
+    output: Path  # the output the command would write; must stay absent
+    store: Path | None = None  # a pending store the failed extraction may leave, which readers must refuse
+
+
+class Registry:
+    """Named bad-input cases (shared with test_cli_bad_inputs_policy.py); `params()` feeds pytest.mark.parametrize,
+    with a strict xfail where a case declares one."""
+
+    def __init__(self) -> None:
+        self.cases: dict[str, Callable[..., Case]] = {}
+        self.xfail: dict[str, str] = {}
+
+    def case(self, name: str, xfail: str | None = None):
+        def register(fn):
+            self.cases[name] = fn
+            if xfail:
+                self.xfail[name] = xfail
+            return fn
+
+        return register
+
+    def params(self) -> list:
+        return [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=self.xfail[n])) if n in self.xfail else n
+                for n in self.cases]  # fmt: skip
+
+
+CASES = Registry()
+case = CASES.case
+
+
+# ---------------------------------------------------------------- worlds
+
+
+GT = [
+    {"instr_id": "7_0", "trajectory": [["a", 0, 0], ["b", 0, 0], ["c", 0, 0], ["d", 0, 0]]},
+    {"instr_id": "7_1", "trajectory": ["a", "b", "c"]},
+    {"instr_id": "8_0", "trajectory": [["d"], ["c"]]},
+]
+EPISODES = [
+    {"distance": 6.0, "scan": "line", "path_id": 7, "path": ["a", "b", "c", "d"], "heading": 0.0,
+     "instructions": ["walk straight to the end", "go forward six metres"]},
+    {"distance": 3.0, "scan": "line", "path_id": 8, "path": ["d", "c"], "heading": 3.14, "instructions": ["turn around"]},
+]  # fmt: skip
+
+
+def _line(root: Path) -> Path:
+    """The `line_dir` world: scan 'line' a-b-c-d plus excluded 'x', split 'val'."""
+    data = root / "data"
+    write_scan(data, "line", LINE_NODES, LINE_EDGES + [("d", "x")], excluded={"x"})
+    (data / "annotations").mkdir()
+    _dump(data / "annotations" / "R2R_val.json", EPISODES)
+    return data
+
+
+def _dump(path: Path, obj) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj))
+    return path
+
+
+def _conn(data: Path) -> Path:
+    return data / "connectivity" / "line_connectivity.json"
+
+
+def _candidates(root: Path, data: Path, bad: str, keyword: str, scan: str = "line") -> Case:
+    out = root / "out" / "cands.json"
+    return Case(["candidates", "--data-dir", str(data), "--scan", scan, "--output", str(out)], bad, keyword, out)
+
+
+def _evaluate(root: Path, data: Path, bad: str, keyword: str, preds=GT, split: str = "val") -> Case:
+    p = preds if isinstance(preds, Path) else _dump(root / "preds.json", preds)
+    out = root / "out" / "metrics.json"
+    args = [
+        "evaluate",
+        "--predictions",
+        str(p),
+        "--split",
+        split,
+        "--data-dir",
+        str(data),
+        "--output",
+        str(out),
+    ]
+    return Case(args, bad, keyword, out)
+
+
+def _extract(root: Path, backbone: Path, bad: str, keyword: str, *, images: str | None = None, split: str = "train",
+             extra: tuple[str, ...] = (), pending_ok: bool = False, store: Path | None = None) -> Case:  # fmt: skip
+    store = store or root / "out" / "latents.zarr"
+    args = ["extract", "--split", split, "--data-dir", str(root), "--store", str(store),
+            "--images", images or str(root / "feats.h5"), "--backbone-path", str(backbone), "--dtype", "fp32", *extra]  # fmt: skip
+    return Case(args, bad, keyword, store, store if pending_ok else None)
+
+
+def _edit_conn(root: Path, edit: Callable[[list], None], keyword: str) -> Case:
+    data = _line(root)
+    rows = json.loads(_conn(data).read_text())
+    edit(rows)
+    _conn(data).write_text(json.dumps(rows))
+    return _candidates(root, data, _conn(data).name, keyword)
+
+
+def _edit_ann(root: Path, edit: Callable[[list], None], keyword: str) -> Case:
+    data = _line(root)
+    eps = json.loads(json.dumps(EPISODES))
+    edit(eps)
+    ann = _dump(data / "annotations" / "R2R_val.json", eps)
+    return _evaluate(root, data, ann.name, keyword)
+
+
+def _preds(root: Path, preds, keyword: str, **kw) -> Case:
+    return _evaluate(root, _line(root), "preds.json", keyword, preds=preds, **kw)
+
+
+# ---------------------------------------------------------------- connectivity (navgpt2 candidates)
+
+
+@case("conn_invalid_json")
+def _(root, bb):
+    data = _line(root)
+    _conn(data).write_text('[{"image_id": "a", pose: }]')
+    return _candidates(root, data, _conn(data).name, "invalid JSON")
+
+
+@case("conn_truncated")
+def _(root, bb):
+    data = _line(root)
+    text = _conn(data).read_text()
+    _conn(data).write_text(text[: len(text) // 2])
+    return _candidates(root, data, _conn(data).name, "invalid JSON")
+
+
+@case("conn_empty_file")
+def _(root, bb):
+    data = _line(root)
+    _conn(data).write_bytes(b"")
+    return _candidates(root, data, _conn(data).name, "invalid JSON")
+
+
+@case("conn_not_array")
+def _(root, bb):
+    data = _line(root)
+    _dump(_conn(data), {"a": 1})
+    return _candidates(root, data, _conn(data).name, "JSON array")
+
+
+@case("conn_missing_pose")
+def _(root, bb):
+    return _edit_conn(root, lambda rows: rows[1].pop("pose"), "field 'pose': missing")
+
+
+@case("conn_missing_unobstructed")
+def _(root, bb):
+    return _edit_conn(root, lambda rows: rows[2].pop("unobstructed"), "field 'unobstructed': missing")
+
+
+@case("conn_pose_wrong_length")
+def _(root, bb):
+    return _edit_conn(root, lambda rows: rows[0].update(pose=rows[0]["pose"][:12]), "pose.*expected 16 numbers")
+
+
+@case("conn_pose_nan")
+def _(root, bb):
+    return _edit_conn(root, lambda rows: rows[3]["pose"].__setitem__(7, float("nan")), "pose.*finite")
+
+
+@case("conn_unobstructed_wrong_length")
+def _(root, bb):
+    return _edit_conn(root, lambda rows: rows[1]["unobstructed"].pop(), "unobstructed.*expected 5 booleans")
+
+
+@case("conn_unobstructed_not_bool")
+def _(root, bb):
+    return _edit_conn(root, lambda rows: rows[1]["unobstructed"].__setitem__(0, 1), "unobstructed.*booleans")
+
+
+@case("conn_duplicate_image_id")
+def _(root, bb):
+    return _edit_conn(root, lambda rows: rows[1].update(image_id="a"), "duplicate image_id")
+
+
+@case("conn_non_utf8")
+def _(root, bb):
+    data = _line(root)
+    _conn(data).write_bytes('[{"image_id": "caf\u00e9"}]'.encode("latin-1"))
+    return _candidates(root, data, _conn(data).name, "not UTF-8")
+
+
+@case("conn_unknown_scan")
+def _(root, bb):
+    return _candidates(root, _line(root), "ghost_connectivity.json", "unknown scan", scan="ghost")
+
+
+@case("conn_not_a_data_dir")
+def _(root, bb):
+    (root / "empty").mkdir()
+    return _candidates(root, root / "empty", "empty", "not a data dir")
+
+
+# ---------------------------------------------------------------- annotations (navgpt2 evaluate)
+
+
+@case("ann_invalid_json")
+def _(root, bb):
+    data = _line(root)
+    (data / "annotations" / "R2R_val.json").write_text('[{"scan": "line",')
+    return _evaluate(root, data, "R2R_val.json", "invalid JSON")
+
+
+@case("ann_not_array")
+def _(root, bb):
+    data = _line(root)
+    _dump(data / "annotations" / "R2R_val.json", {"scan": "line"})
+    return _evaluate(root, data, "R2R_val.json", "JSON array")
+
+
+@case("ann_missing_path")
+def _(root, bb):
+    return _edit_ann(root, lambda eps: eps[1].pop("path"), "field 'path': missing")
+
+
+@case("ann_missing_instructions")
+def _(root, bb):
+    return _edit_ann(root, lambda eps: eps[0].pop("instructions"), "field 'instructions': missing")
+
+
+@case("ann_empty_instruction")
+def _(root, bb):
+    return _edit_ann(root, lambda eps: eps[0]["instructions"].__setitem__(1, "   "), "instructions\\[1\\].*empty")
+
+
+@case("ann_empty_instruction_list")
+def _(root, bb):
+    return _edit_ann(root, lambda eps: eps[0].update(instructions=[]), "instructions.*non-empty")
+
+
+@case("ann_unknown_scan")
+def _(root, bb):
+    return _edit_ann(root, lambda eps: eps[1].update(scan="ghost"), "unknown scan 'ghost'")
+
+
+@case("ann_viewpoint_not_in_graph")
+def _(root, bb):
+    return _edit_ann(root, lambda eps: eps[0]["path"].__setitem__(2, "zz"), "viewpoint zz is not in scan line")
+
+
+@case("ann_excluded_viewpoint")
+def _(root, bb):
+    return _edit_ann(root, lambda eps: eps[0]["path"].append("x"), "viewpoint x is excluded")
+
+
+@case("ann_not_adjacent")
+def _(root, bb):
+    return _edit_ann(root, lambda eps: eps[0].update(path=["a", "c", "d"]), "a -> c is not an edge")
+
+
+@case("ann_duplicate_path_id")
+def _(root, bb):
+    return _edit_ann(root, lambda eps: eps[1].update(path_id=7), "duplicate path_id")
+
+
+@case("ann_heading_not_number")
+def _(root, bb):
+    return _edit_ann(root, lambda eps: eps[0].update(heading="north"), "heading.*finite number")
+
+
+@case("ann_non_utf8")
+def _(root, bb):
+    data = _line(root)
+    text = json.dumps(EPISODES, ensure_ascii=False).replace("turn around", "turn around the caf\u00e9")
+    (data / "annotations" / "R2R_val.json").write_bytes(text.encode("latin-1"))
+    return _evaluate(root, data, "R2R_val.json", "not UTF-8")
+
+
+# ---------------------------------------------------------------- predictions (navgpt2 evaluate)
+
+
+@case("pred_invalid_json")
+def _(root, bb):
+    data = _line(root)
+    p = root / "preds.json"
+    p.write_text('[{"instr_id": "7_0", "trajectory": ["a"')
+    return _evaluate(root, data, "preds.json", "invalid JSON", preds=p)
+
+
+@case("pred_geometry_ensemble")
+def _(root, bb):
+    c = _evaluate(root, _line(root), "--geometry-ensemble", "needs --checkpoint")
+    c.args.append("--geometry-ensemble")
+    return c
+
+
+@case("pred_file_missing")
+def _(root, bb):
+    return _evaluate(root, _line(root), "nothere.json", "not found", preds=root / "nothere.json")
+
+
+@case("pred_not_a_list")
+def _(root, bb):
+    return _preds(root, {"7_0": ["a", "b"]}, "JSON array")
+
+
+@case("pred_unknown_instr_id")
+def _(root, bb):
+    return _preds(root, [*GT, {"instr_id": "9_0", "trajectory": ["a"]}], "9_0.*unknown instr_id")
+
+
+@case("pred_duplicate_instr_id")
+def _(root, bb):
+    return _preds(root, [*GT, GT[1]], "7_1.*duplicate instr_id")
+
+
+@case("pred_missing_instr_id")
+def _(root, bb):
+    return _preds(root, GT[:2], "1 of 3 episodes have no prediction")
+
+
+@case("pred_wrong_start")
+def _(root, bb):
+    return _preds(root, [GT[0], {"instr_id": "7_1", "trajectory": ["b", "c"]}, GT[2]], "7_1.*starts at b")
+
+
+@case("pred_non_adjacent_move")
+def _(root, bb):
+    return _preds(root, [GT[0], {"instr_id": "7_1", "trajectory": ["a", "c"]}, GT[2]], "a -> c is not an edge")
+
+
+@case("pred_viewpoint_not_in_scan")
+def _(root, bb):
+    return _preds(root, [GT[0], {"instr_id": "7_1", "trajectory": ["a", "zz"]}, GT[2]], "zz is not in scan")
+
+
+@case("pred_empty_trajectory")
+def _(root, bb):
+    return _preds(root, [GT[0], {"instr_id": "7_1", "trajectory": []}, GT[2]], "trajectory.*non-empty list")
+
+
+@case("pred_wrong_entry_shape")
+def _(root, bb):
+    return _preds(root, [GT[0], ["7_1", ["a"]], GT[2]], "record 1.*instr_id.*trajectory")
+
+
+@case("pred_wrong_step_shape")
+def _(root, bb):
+    return _preds(root, [GT[0], {"instr_id": "7_1", "trajectory": ["a", 3.5]}, GT[2]], "trajectory\\[1\\]")
+
+
+# ---------------------------------------------------------------- CLI options
+
+
+@case("cli_evaluate_unknown_split")
+def _(root, bb):
+    return _evaluate(root, _line(root), "R2R_nosuch.json", "unknown split 'nosuch'", split="nosuch")
+
+
+@case("cli_extract_unknown_split")
+def _(root, bb):
+    write_feature_world(root)
+    return _extract(root, bb, "R2R_nosuch.json", "unknown split 'nosuch'", split="nosuch")
+
+
+@case("cli_batch_size_zero")
+def _(root, bb):
+    write_feature_world(root)
+    return _extract(root, bb, "--batch-size", "positive", extra=("--batch-size", "0"))
+
+
+@case("cli_batch_size_negative")
+def _(root, bb):
+    write_feature_world(root)
+    return _extract(root, bb, "--batch-size", "positive", extra=("--batch-size", "-4"))
+
+
+@case("cli_workers_negative")
+def _(root, bb):
+    write_feature_world(root)
+    return _extract(root, bb, "--workers", ">= 0", extra=("--workers", "-1"))
+
+
+@case("cli_dtype_unknown")
+def _(root, bb):
+    write_feature_world(root)
+    return _extract(root, bb, "--dtype", "bf16, fp32", extra=("--dtype", "fp8"))
+
+
+@case("cli_align_weight_negative")
+def _(root, bb):
+    out = root / "out" / "tiny"
+    return Case(["pretrain-tiny", "--out", str(out), "--align-weight", "-1"], "--align-weight", ">= 0", out)
+
+
+@case("cli_world_size_unknown")
+def _(root, bb):
+    out = root / "out" / "world"
+    return Case(["demo-world", "--out", str(out), "--size", "huge"], "--size", "default, tiny, large", out)
+
+
+@case("cli_demo_size_unknown")
+def _(root, bb):
+    out = root / "out" / "demo"
+    return Case(["demo", "--world", str(out / "world"), "--run", str(out / "run"), "--size", "huge"], "--size",
+                "default, tiny, large", out)  # fmt: skip
+
+
+# ---------------------------------------------------------------- stores (navgpt2 extract)
+
+
+@case("store_exists_not_zarr")
+def _(root, bb):
+    write_feature_world(root)
+    store = root / "out" / "latents.zarr"
+    _dump(store / "notes.json", {"hello": 1})
+    c = _extract(root, bb, "latents.zarr", "not a zarr store")
+    return c._replace(output=root / "out" / "latents.zarr" / "zarr.json")
+
+
+@case("store_is_a_file")
+def _(root, bb):
+    write_feature_world(root)
+    store = root / "out" / "latents.zarr"
+    _dump(store, [1, 2])
+    c = _extract(root, bb, "latents.zarr", "not a zarr store")
+    return c._replace(output=root / "out" / "nothing-written")
+
+
+@case("store_other_dtype")
+def _(root, bb):
+    """Extending an fp32 store with --dtype bf16."""
+    shutil.copytree(_fp32_world(bb), root, dirs_exist_ok=True)
+    c = _extract(root, bb, "latents.zarr", "another compute_dtype", store=root / "store" / "latents.zarr",
+                 extra=("--dtype", "bf16"))  # fmt: skip
+    return c._replace(output=root / "store" / "nothing-written")
+
+
+_FP32: dict[str, Path] = {}
+
+
+def _fp32_world(bb: Path) -> Path:
+    """A feature world with a finished fp32 store of `train` in store/latents.zarr (built once per session)."""
+    if "root" not in _FP32:
+        import tempfile
+
+        root = Path(tempfile.mkdtemp(prefix="navgpt2-fp32-"))
+        write_feature_world(root)
+        r = CliRunner().invoke(app, _extract(root, bb, "", "", store=root / "store" / "latents.zarr").args)
+        assert r.exit_code == 0, r.output
+        _FP32["root"] = root
+    return _FP32["root"]
+
+
+# ---------------------------------------------------------------- images and features (navgpt2 extract)
+
+
+def _rewrite_h5(root: Path, *, drop: str | None = None, width: int = 96) -> None:
+    import h5py
+
+    rng = np.random.default_rng(0)
+    with h5py.File(root / "feats.h5", "w") as f:
+        for i in range(6):
+            if f"zig_v{i}" != drop:
+                f[f"zig_v{i}"] = rng.standard_normal((36, 257, width)).astype(np.float16)
+
+
+@case("h5_key_missing")
+def _(root, bb):
+    write_feature_world(root)
+    _rewrite_h5(root, drop="zig_v2")
+    return _extract(root, bb, "feats.h5", "no dataset 'zig_v2'", pending_ok=True)
+
+
+@case("h5_wrong_width")
+def _(root, bb):
+    write_feature_world(root)
+    _rewrite_h5(root, width=64)
+    return _extract(root, bb, "feats.h5", "64", pending_ok=True)
+
+
+@case("h5_wrong_view_count")
+def _(root, bb):
+    import h5py
+
+    write_feature_world(root)
+    with h5py.File(root / "feats.h5", "a") as f:
+        del f["zig_v0"]
+        f["zig_v0"] = np.zeros((7, 257, 96), np.float16)
+    return _extract(root, bb, "feats.h5", "holds 7 views", pending_ok=True)
+
+
+@case("h5_not_hdf5")
+def _(root, bb):
+    write_feature_world(root)
+    (root / "feats.h5").write_bytes(b"this is not an HDF5 file" * 10)
+    return _extract(root, bb, "feats.h5", "not a readable HDF5", pending_ok=True)
+
+
+@case("h5_file_missing")
+def _(root, bb):
+    write_feature_world(root)
+    return _extract(root, bb, "other.h5", "not found", images=str(root / "other.h5"))
+
+
+@case("images_unknown_kind")
+def _(root, bb):
+    write_feature_world(root)
+    (root / "feats.txt").write_text("x")
+    return _extract(root, bb, "feats.txt", "expected 'demo'", images=str(root / "feats.txt"))
+
+
+def _image_dir(root: Path, broken: bytes | None) -> Path:
+    """Every view of every zig viewpoint as a small PNG; with `broken`, view 00.. of v0 are those bytes instead."""
+    from PIL import Image
+
+    imgs = root / "views"
+    for i in range(6):
+        folder = imgs / "zig" / f"v{i}"
+        folder.mkdir(parents=True)
+        for ix in range(36):
+            if broken is not None and i == 0:
+                (folder / f"{ix:02d}.png").write_bytes(broken)
+            else:
+                Image.new("RGB", (32, 24), (ix * 7, i * 40, 100)).save(folder / f"{ix:02d}.png")
+    return imgs
+
+
+@case("imagedir_unreadable_image")
+def _(root, bb):
+    write_feature_world(root)
+    imgs = _image_dir(root, b"\x89PNG\r\n\x1a\n garbage, not a png")
+    return _extract(root, bb, "/v0/", "unreadable image", images=str(imgs), pending_ok=True)
+
+
+@case("imagedir_missing_view")
+def _(root, bb):
+    write_feature_world(root)
+    imgs = _image_dir(root, None)
+    for p in (imgs / "zig" / "v1").iterdir():
+        p.unlink()
+    return _extract(root, bb, "/v1/", "not found", images=str(imgs), pending_ok=True)
+
+
+def _lmdb(root: Path, value: dict | bytes, key: str = "zig_v0") -> Path:
+    import lmdb
+    import msgpack
+
+    path = root / "feats.lmdb"
+    env = lmdb.open(str(path), map_size=1 << 28)
+    with env.begin(write=True) as txn:
+        for i in range(6):
+            k = f"zig_v{i}"
+            good = np.zeros((36, 257, 96), np.float16)
+            v = value if k == key else {"data": good.tobytes(), "type": "float16", "shape": list(good.shape)}
+            txn.put(k.encode(), v if isinstance(v, bytes) else msgpack.packb(v))
+    env.close()
+    return path
+
+
+@case("lmdb_value_wrong_shape")
+def _(root, bb):
+    write_feature_world(root)
+    bad = np.zeros((36, 257, 96), np.float16)
+    path = _lmdb(root, {"data": bad.tobytes(), "type": "float16", "shape": [36, 257, 95]})
+    return _extract(
+        root,
+        bb,
+        "feats.lmdb",
+        "zig_v0.*shape.*holds 888192 float16 numbers",
+        images=str(path),
+        pending_ok=True,
+    )
+
+
+@case("lmdb_value_wrong_view_count")
+def _(root, bb):
+    write_feature_world(root)
+    bad = np.zeros((5, 257, 96), np.float16)
+    path = _lmdb(root, {"data": bad.tobytes(), "type": "float16", "shape": list(bad.shape)})
+    return _extract(root, bb, "feats.lmdb", "holds 5 views", images=str(path), pending_ok=True)
+
+
+@case("lmdb_value_not_msgpack")
+def _(root, bb):
+    write_feature_world(root)
+    path = _lmdb(root, b"\xc1\xc1 not msgpack")
+    return _extract(root, bb, "feats.lmdb", "not msgpack", images=str(path), pending_ok=True)
+
+
+# ---------------------------------------------------------------- the run
+
+
+def _snapshot(root: Path, skip: Path | None) -> dict[str, tuple[bytes, int]]:
+    out = {}
+    for p in sorted(root.rglob("*")):
+        if skip is not None and (p == skip or skip in p.parents):
+            continue
+        if p.is_file():
+            out[str(p.relative_to(root))] = (p.read_bytes(), p.stat().st_mtime_ns)
+    return out
+
+
+@pytest.mark.parametrize("name", CASES.params())
+def test_bad_input_is_one_line_exit_2(name, tmp_path, tiny_backbone):
+    root = tmp_path / "case"
+    root.mkdir()
+    c = CASES.cases[name](root, tiny_backbone)
+    before = _snapshot(root, c.store)
+    r = CliRunner().invoke(app, c.args)
+    everything = r.stdout + r.stderr
+    assert "Traceback" not in everything
+    assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
+    assert r.exit_code == 2, everything
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert c.bad in lines[0], lines[0]
+    assert re.search(c.keyword, lines[0]), lines[0]
+    assert _snapshot(root, c.store) == before, "an input was modified or an output written"
+    assert not c.output.exists() or c.output == c.store
+    if c.store is not None and c.store.exists():
+        with pytest.raises(InputError, match="interrupted"):
+            LatentStore(c.store)
+
+
+# ---------------------------------------------------------------- reader side, through the Python API
+
+
+def test_scans_txt_lists_a_scan_without_file(tmp_path):
+    from pipeline.r2r.datadir import DataDir
+
+    data = _line(tmp_path)
+    (data / "connectivity" / "scans.txt").write_text("line\nghost\n")
+    with pytest.raises(InputError, match=r"scans.txt: record line 2: scan ghost has no file ghost_connectivity.json"):
+        DataDir(data).scans()
+
+
+def test_scans_txt_not_utf8(tmp_path):
+    from pipeline.r2r.datadir import DataDir
+
+    data = _line(tmp_path)
+    (data / "connectivity" / "scans.txt").write_bytes("line\ncaf\u00e9\n".encode("latin-1"))
+    with pytest.raises(InputError, match=r"scans.txt: not UTF-8"):
+        DataDir(data).scans()
+
+
+def _copy_store(bb: Path, tmp_path: Path) -> Path:
+    return Path(shutil.copytree(_fp32_world(bb) / "store" / "latents.zarr", tmp_path / "latents.zarr"))
+
+
+def test_reader_refuses_pending_attribute(tmp_path, tiny_backbone):
+    import zarr
+
+    store = _copy_store(tiny_backbone, tmp_path)
+    zarr.open_group(store, mode="r+", use_consolidated=False).attrs["pending"] = "val_seen"
+    with pytest.raises(InputError, match="latents.zarr: an extraction into this store was interrupted"):
+        LatentStore(store)
+
+
+def test_reader_refuses_store_with_pending_plan(tmp_path, tiny_backbone):
+    """Killed inside finalize, after `pending` left the attributes but before `_pending.json` was removed."""
+    store = _copy_store(tiny_backbone, tmp_path)
+    (store / "_pending.json").write_text("{}")
+    with pytest.raises(InputError, match="latents.zarr: an extraction into this store was interrupted"):
+        LatentStore(store)
+
+
+def test_reader_refuses_non_store(tmp_path):
+    (tmp_path / "latents.zarr").mkdir()
+    with pytest.raises(InputError, match="latents.zarr: not a zarr store"):
+        LatentStore(tmp_path / "latents.zarr")
+
+
+def test_reader_refuses_corrupt_metadata(tmp_path, tiny_backbone):
+    store = _copy_store(tiny_backbone, tmp_path)
+    (store / "zarr.json").write_text('{"zarr_format": 3, "node_type": ')
+    with pytest.raises(InputError, match="latents.zarr: unreadable zarr store"):
+        LatentStore(store)
+
+
+def test_reader_refuses_missing_array(tmp_path, tiny_backbone):
+    import zarr
+
+    store = _copy_store(tiny_backbone, tmp_path)
+    shutil.rmtree(store / "instructions" / "offsets")
+    zarr.consolidate_metadata(store)
+    with pytest.raises(InputError, match="latents.zarr: store is missing array"):
+        LatentStore(store)
+
+
+def test_reader_refuses_corrupt_chunk(tmp_path, tiny_backbone):
+    store = _copy_store(tiny_backbone, tmp_path)
+    chunk = store / "views" / "latents" / "c" / "0" / "0" / "0"
+    chunk.write_bytes(chunk.read_bytes()[:100])
+    st = LatentStore(store)
+    with pytest.raises(InputError, match="latents.zarr: corrupt chunk 0 of views"):
+        st.view_latents([0])

@@ -1,0 +1,478 @@
+"""The bad-input corpus of `test_cli_bad_inputs_pipeline`, for the policy commands (train-policy, evaluate --checkpoint, reason)
+and for unwritable outputs: exit code 2, one line on stderr naming the file or option, no traceback, nothing
+new or modified under the case's directory.
+
+The cases share one tiny trained run (grid world, d=16 synthetic store, 2 iterations), built once per session
+and copied into each case's directory.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import re
+import shutil
+import tempfile
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import write_feature_world, write_grid_dir
+from test_cli_bad_inputs_pipeline import Case, Registry, _snapshot
+from typer.testing import CliRunner
+
+from cli import app
+from pipeline.store.synthetic import write_random_store
+
+SPLITS = ["train", "val_seen", "val_unseen"]
+TINY_POLICY = {
+    "hidden": 32,
+    "heads": 2,
+    "ffn": 64,
+    "pano_layers": 1,
+    "graph_layers": 2,
+    "dropout": 0.0,
+    "feat_dropout": 0.0,
+}
+TINY = {"iterations": 2, "batch_size": 2, "lr": 1e-3, "eval_every": 2, "eval_limit": 2, "eval_batch_size": 4,
+        "policy": TINY_POLICY}  # fmt: skip
+
+CASES = Registry()
+case = CASES.case
+
+
+# ---------------------------------------------------------------- the shared run
+
+
+_BASE: dict[str, Path] = {}
+
+
+def _base() -> Path:
+    """data/ (grid world), store/ (d=16), preset.json (TINY) and run/ (trained on store/), built once."""
+    if "root" not in _BASE:
+        from policy.train import train_policy
+        from policy.config import TrainConfig
+
+        root = Path(tempfile.mkdtemp(prefix="navgpt2-policy-bad-"))
+        write_grid_dir(root / "data")
+        write_random_store(root / "store", root / "data", SPLITS, d_model=16, seed=0)
+        (root / "preset.json").write_text(json.dumps(TINY))
+        cfg = TrainConfig.from_json(root / "preset.json")
+        train_policy(cfg, root / "store", root / "data", root / "run", progress=False)
+        _BASE["root"] = root
+    return _BASE["root"]
+
+
+def _world(root: Path, run: bool = False) -> None:
+    base = _base()
+    for name in ("data", "store", "preset.json", *(("run",) if run else ())):
+        src = base / name
+        shutil.copytree(src, root / name) if src.is_dir() else shutil.copy2(src, root / name)
+
+
+def _train(root: Path, bad: str, keyword: str, *extra: str, store: str = "store", out: Path | None = None,
+           preset: Path | None = None) -> Case:  # fmt: skip
+    _world(root)
+    out = out or root / "out" / "run"
+    args = ["train-policy", "--store", str(root / store), "--data-dir", str(root / "data"), "--out", str(out),
+            "--preset", str(preset or root / "preset.json"), *extra]  # fmt: skip
+    return Case(args, bad, keyword, out)
+
+
+def _resume(root: Path, bad: str, keyword: str, *extra: str) -> Case:
+    _world(root, run=True)
+    args = ["train-policy", "--store", str(root / "store"), "--data-dir", str(root / "data"), "--out",
+            str(root / "run"), "--preset", str(root / "preset.json"), "--iterations", "4", "--resume", *extra]  # fmt: skip
+    return Case(args, bad, keyword, root / "run" / "nothing-written")
+
+
+def _eval(root: Path, bad: str, keyword: str, *, store: str = "store", split: str = "val_unseen",
+          checkpoint: str = "best.safetensors") -> Case:  # fmt: skip
+    _world(root, run=True)
+    out = root / "out" / "metrics.json"
+    args = ["evaluate", "--checkpoint", str(root / "run" / checkpoint), "--store", str(root / store), "--data-dir",
+            str(root / "data"), "--split", split, "--output", str(out)]  # fmt: skip
+    return Case(args, bad, keyword, out)
+
+
+def _probe_unwritable(folder: Path) -> None:
+    """chmod 0o500 `folder`; skip when writes still succeed (root ignores mode bits)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    folder.chmod(0o500)
+    probe = folder / ".probe"
+    try:
+        probe.write_text("x")
+    except PermissionError:
+        return
+    probe.unlink()
+    folder.chmod(0o700)
+    pytest.skip(f"running as uid {os.getuid()}: chmod 0o500 does not stop writes into {folder}")
+
+
+# ---------------------------------------------------------------- train-policy: store and options
+
+
+@case("train_store_lacks_train_split")
+def _(root, request):
+    c = _train(root, "valstore", "no latents for split 'train'", store="valstore")
+    write_random_store(root / "valstore", root / "data", ["val_seen", "val_unseen"], d_model=16)
+    return c
+
+
+@case("train_iterations_zero")
+def _(root, request):
+    return _train(root, "iterations", "positive int, got 0", "--iterations", "0")
+
+
+@case("train_batch_size_zero")
+def _(root, request):
+    return _train(root, "batch_size", "positive int, got 0", "--batch-size", "0")
+
+
+@case("train_batch_size_negative")
+def _(root, request):
+    return _train(root, "batch_size", "positive int, got -3", "--batch-size", "-3")
+
+
+@case("train_eval_every_zero")
+def _(root, request):
+    return _train(root, "eval_every", "positive int, got 0", "--eval-every", "0")
+
+
+@case("train_lr_zero")
+def _(root, request):
+    return _train(root, "lr", "positive number, got 0", "--lr", "0")
+
+
+@case("train_bc_weight_negative")
+def _(root, request):
+    return _train(root, "bc_weight", "non-negative number, got -0.5", "--bc-weight", "-0.5")
+
+
+@case("train_sap_warmup_blind")
+def _(root, request):
+    return _train(root, "sap_warmup", "needs view latents", "--sap-warmup", "1", "--blind")
+
+
+@case("train_sap_warmup_negative")
+def _(root, request):
+    return _train(root, "sap_warmup", "int >= 0, got -1", "--sap-warmup", "-1")
+
+
+@case("train_match_bins_negative")
+def _(root, request):
+    return _train(root, "match_bins", "int >= 0, got -1", "--match-bins", "-1")
+
+
+@case("train_match_only_without_bins")
+def _(root, request):
+    return _train(root, "match_only", "needs match_bins > 0", "--match-only")
+
+
+@case("train_match_window_without_bins")
+def _(root, request):
+    return _train(root, "match_window", "match_window=3 needs match_bins > 0", "--match-window", "3")
+
+
+@case("train_match_window_zero")
+def _(root, request):
+    return _train(root, "match_window", "positive int, got 0", "--match-bins", "4", "--match-window", "0")
+
+
+@case("train_lr_schedule_unknown")
+def _(root, request):
+    return _train(root, "lr_schedule", "constant, cosine, got 'linear'", "--lr-schedule", "linear")
+
+
+@case("train_expert_mix_above_one")
+def _(root, request):
+    return _train(root, "expert_mix", "a probability in .0, 1., got 1.5", "--expert-mix", "1.5")
+
+
+@case("train_expert_cost_unknown")
+def _(root, request):
+    return _train(root, "expert_cost", "full, walked, got 'euclid'", "--expert-cost", "euclid")
+
+
+@case("train_lr_final_above_lr")
+def _(root, request):
+    return _train(root, "lr_final", "at most lr", "--lr-schedule", "cosine", "--lr-final", "1")
+
+
+@case("train_geometry_dropout_out_of_range")
+def _(root, request):
+    return _train(root, "geometry_dropout", r"probability in \[0, 1\), got 1.0", "--geometry-dropout", "1")
+
+
+@case("train_fraction_out_of_range")
+def _(root, request):
+    return _train(root, "train_fraction", r"fraction in \(0, 1\]", "--train-fraction", "1.5")
+
+
+@case("train_mode_unknown")
+def _(root, request):
+    return _train(root, "mode", "expected one of bc\\+dagger, bc, got 'rl'", "--mode", "rl")
+
+
+@case("train_ablation_unknown")
+def _(root, request):
+    return _train(root, "ablation", "must be one of .*got 'half'", "--ablation", "half")
+
+
+@case("train_aug_file_missing")
+def _(root, request):
+    return _train(root, "aug.json", "not found", "--aug", str(root / "aug.json"))
+
+
+# ---------------------------------------------------------------- train-policy: presets
+
+
+@case("preset_unknown_key")
+def _(root, request):
+    preset = root / "typo.json"
+    preset.write_text(json.dumps({**TINY, "learning_rate": 0.1}))
+    return _train(root, "typo.json", r"unknown field\(s\) \['learning_rate'\]", preset=preset)
+
+
+@case("preset_not_json")
+def _(root, request):
+    preset = root / "preset.yaml"
+    preset.write_text("iterations: 2\nbatch_size: 2\n")
+    return _train(root, "preset.yaml", "invalid JSON", preset=preset)
+
+
+@case("preset_not_an_object")
+def _(root, request):
+    preset = root / "list.json"
+    preset.write_text("[1, 2]")
+    return _train(root, "list.json", "JSON object", preset=preset)
+
+
+@case("preset_bad_value")
+def _(root, request):
+    preset = root / "zero.json"
+    preset.write_text(json.dumps({**TINY, "iterations": 0}))
+    return _train(root, "zero.json", "field 'iterations'.*positive int", preset=preset)
+
+
+@case("preset_not_a_bool")
+def _(root, request):
+    preset = root / "ensemble.json"
+    preset.write_text(json.dumps({**TINY, "geometry_ensemble": "yes"}))
+    return _train(root, "ensemble.json", "field 'geometry_ensemble'.*true or false, got 'yes'", preset=preset)
+
+
+@case("preset_bad_policy")
+def _(root, request):
+    preset = root / "heads.json"
+    preset.write_text(json.dumps({**TINY, "policy": {**TINY_POLICY, "heads": 5}}))
+    return _train(root, "heads.json", "field 'policy'.*not a multiple of heads=5", preset=preset)
+
+
+@case("preset_missing")
+def _(root, request):
+    return _train(root, "nothere.json", "not found", preset=root / "nothere.json")
+
+
+# ---------------------------------------------------------------- train-policy: run directories
+
+
+@case("train_out_inside_store")
+def _(root, request):
+    return _train(root, "store/run", "inside the latent store", out=root / "store" / "run")
+
+
+@case("train_out_is_store")
+def _(root, request):
+    c = _train(root, "store", "inside the latent store", out=root / "store")
+    return c._replace(output=root / "store" / "metrics.jsonl")
+
+
+@case("train_out_parent_is_a_file")
+def _(root, request):
+    (root / "afile").write_text("not a directory")
+    return _train(root, "afile/run", "cannot write the run directory", out=root / "afile" / "run")
+
+
+@case("train_out_unwritable")
+def _(root, request):
+    c = _train(root, "locked/run", "cannot write the run directory", out=root / "locked" / "run")
+    _probe_unwritable(root / "locked")
+    return c
+
+
+@case("train_out_already_holds_a_run")
+def _(root, request):
+    c = _train(root, "run", "already holds a training run", out=root / "run")
+    _world(root / "again", run=True)
+    shutil.copytree(root / "again" / "run", root / "run")
+    shutil.rmtree(root / "again")
+    return c._replace(output=root / "run" / "nothing-written")
+
+
+@case("resume_with_other_config")
+def _(root, request):
+    return _resume(root, "last.safetensors", r"other settings \(lr\)", "--lr", "0.1")
+
+
+@case("resume_with_other_store")
+def _(root, request):
+    c = _resume(root, "last.safetensors", "store_identity")
+    write_random_store(root / "other", root / "data", SPLITS, d_model=16, seed=1)
+    return c._replace(args=[*c.args[:2], str(root / "other"), *c.args[3:]])
+
+
+class _Pwn:
+    """A pickled object that, if unpickled by a full unpickler, creates `marker`."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (pathlib.Path.touch, (pathlib.Path(self.marker),))
+
+
+@case("resume_opt_state_with_pickled_object")
+def _(root, request):
+    c = _resume(root, "last.opt.pt", "not a navgpt2 training state.*UnpicklingError")
+    state = torch.load(root / "run" / "last.opt.pt", weights_only=True)
+    state["loop"]["evil"] = _Pwn(root / "pwned")
+    torch.save(state, root / "run" / "last.opt.pt")
+    return c._replace(output=root / "pwned")
+
+
+@case("resume_opt_state_truncated")
+def _(root, request):
+    c = _resume(root, "last.opt.pt", "not a navgpt2 training state")
+    path = root / "run" / "last.opt.pt"
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    return c
+
+
+@case("resume_opt_state_missing_keys")
+def _(root, request):
+    c = _resume(root, "last.opt.pt", "training state is missing optimizer")
+    torch.save({"iteration": 2, "torch_rng": torch.get_rng_state(), "loop": {}}, root / "run" / "last.opt.pt")
+    return c
+
+
+# ---------------------------------------------------------------- evaluate --checkpoint
+
+
+@case("eval_checkpoint_truncated")
+def _(root, request):
+    c = _eval(root, "best.safetensors", "not a safetensors checkpoint")
+    path = root / "run" / "best.safetensors"
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    return c
+
+
+@case("eval_checkpoint_empty")
+def _(root, request):
+    c = _eval(root, "best.safetensors", "not a safetensors checkpoint")
+    (root / "run" / "best.safetensors").write_bytes(b"")
+    return c
+
+
+@case("eval_checkpoint_not_safetensors")
+def _(root, request):
+    c = _eval(root, "last.opt.pt", "not a safetensors checkpoint", checkpoint="last.opt.pt")
+    return c
+
+
+@case("eval_checkpoint_plain_safetensors")
+def _(root, request):
+    from safetensors.torch import save_file
+
+    c = _eval(root, "plain.safetensors", "expected a navgpt2-policy/1 checkpoint", checkpoint="plain.safetensors")
+    save_file({"w": torch.zeros(2)}, root / "run" / "plain.safetensors")
+    return c
+
+
+@case("eval_checkpoint_missing")
+def _(root, request):
+    return _eval(root, "nothere.safetensors", "checkpoint not found", checkpoint="nothere.safetensors")
+
+
+@case("eval_checkpoint_other_store")
+def _(root, request):
+    c = _eval(root, "best.safetensors", "field 'store_identity'.*trained on a store with identity", store="other")
+    write_random_store(root / "other", root / "data", SPLITS, d_model=16, seed=1)
+    return c
+
+
+@case("eval_checkpoint_other_width")
+def _(root, request):
+    c = _eval(root, "best.safetensors", "field 'd_model'.*16-wide latents.*24-wide", store="wide")
+    write_random_store(root / "wide", root / "data", SPLITS, d_model=24, seed=0)
+    return c
+
+
+@case("eval_checkpoint_unknown_split")
+def _(root, request):
+    return _eval(root, "store", "no latents for split 'nosuch'", split="nosuch")
+
+
+# ---------------------------------------------------------------- reason
+
+
+@case("reason_unknown_episode")
+def _(root, request):
+    _world(root, run=True)
+    out = root / "out" / "reason"
+    args = ["reason", "--episode", "nosuch_0", "--checkpoint", str(root / "run" / "best.safetensors"), "--store",
+            str(root / "store"), "--data-dir", str(root / "data"), "--out", str(out)]  # fmt: skip
+    return Case(args, "store", "episode nosuch_0 is in none of the store's splits", out)
+
+
+# ---------------------------------------------------------------- extract into an unwritable place
+# (an OSError from zarr: cli.py `_cli` turns it into one line)
+
+
+def _extract(root: Path, request, store: Path) -> Case:
+    bb = request.getfixturevalue("tiny_backbone")
+    write_feature_world(root)
+    args = ["extract", "--split", "train", "--data-dir", str(root), "--store", str(store), "--images",
+            str(root / "feats.h5"), "--backbone-path", str(bb), "--dtype", "fp32"]  # fmt: skip
+    return Case(args, store.parent.name, "(?i)not a directory|permission|cannot", store)
+
+
+@case("extract_store_parent_is_a_file")
+def _(root, request):
+    (root / "afile").write_text("not a directory")
+    return _extract(root, request, root / "afile" / "latents.zarr")
+
+
+@case("extract_store_unwritable")
+def _(root, request):
+    c = _extract(root, request, root / "locked" / "latents.zarr")
+    _probe_unwritable(root / "locked")
+    return c
+
+
+# ---------------------------------------------------------------- the run
+
+
+@pytest.mark.parametrize("name", CASES.params())
+def test_bad_policy_input_is_one_line_exit_2(name, tmp_path, request):
+    root = tmp_path / "case"
+    root.mkdir()
+    c = CASES.cases[name](root, request)
+    before = _snapshot(root, None)
+    try:
+        r = CliRunner().invoke(app, c.args)
+    finally:
+        for p in root.rglob("*"):  # undo _probe_unwritable so that tmp_path can be cleaned
+            if p.is_dir():
+                p.chmod(0o700)
+    everything = r.stdout + r.stderr
+    assert "Traceback" not in everything
+    assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
+    assert r.exit_code == 2, everything
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert c.bad in lines[0], lines[0]
+    assert re.search(c.keyword, lines[0]), lines[0]
+    assert _snapshot(root, None) == before, "an input was modified or an output written"
+    assert not c.output.exists()
