@@ -38,7 +38,8 @@ def _timed(fn, repeat: int) -> float:
 
 
 def bench_tiny(batch: int, repeat: int) -> dict:
-    from pipeline.vlm.backbone import FrozenVLM, resolve_backbone
+    from pipeline.vlm.backbone import FrozenVLM
+    from pipeline.vlm.presets import resolve_backbone
 
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 255, (168, 224, 3), dtype=np.uint8) for _ in range(batch)]

@@ -30,7 +30,8 @@ def main() -> None:
         grounding_scores,
         record_targets,
     )
-    from pipeline.vlm.backbone import FrozenVLM, resolve_backbone
+    from pipeline.vlm.backbone import FrozenVLM
+    from pipeline.vlm.presets import resolve_backbone
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data-dir", type=Path, default=Path("demo"))

@@ -77,7 +77,8 @@ def grounding(store_path: Path, data_dir: Path, split: str, backbone: str, limit
     from pipeline.demo.captions import DemoLabeller
     from pipeline.common.errors import InputError
     from pipeline.store.latents import LatentStore
-    from pipeline.vlm.backbone import FrozenVLM, resolve_backbone
+    from pipeline.vlm.backbone import FrozenVLM
+    from pipeline.vlm.presets import resolve_backbone
     from policy.match import phrase_means, unit_rows
 
     store = LatentStore(store_path)

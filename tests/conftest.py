@@ -85,7 +85,7 @@ def line_dir(tmp_path: Path) -> Path:
 @pytest.fixture(scope="session")
 def tiny_backbone(tmp_path_factory) -> Path:
     """The `tiny` InstructBLIP, built once per test session (a few seconds) and loaded with `from_pretrained`."""
-    from pipeline.vlm.backbone import build_tiny_backbone
+    from pipeline.vlm.tiny import build_tiny_backbone
 
     return build_tiny_backbone(tmp_path_factory.mktemp("backbone") / "tiny", seed=0)
 

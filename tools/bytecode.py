@@ -39,7 +39,8 @@ def import_what_navgpt2_uses() -> None:
     import policy.reason  # noqa: F401
     import policy.train  # noqa: F401
     from pipeline.demo import generate_world  # noqa: F401
-    from pipeline.vlm.backbone import FrozenVLM, resolve_backbone
+    from pipeline.vlm.backbone import FrozenVLM
+    from pipeline.vlm.presets import resolve_backbone
 
     FrozenVLM.load(resolve_backbone("tiny"))  # transformers imports its model, tokenizer and processor modules lazily
 

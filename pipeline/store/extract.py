@@ -168,7 +168,7 @@ def _check_identity(store: Path, old: dict, new: dict) -> None:
 
 
 def _make_plan(cfg: ExtractConfig, data: DataDir, group, identity: dict, backbone_dir: Path) -> dict:
-    from pipeline.vlm import backbone as vlm
+    from pipeline.vlm.loading import instruction_token_counts
 
     have_views = set(
         zip(
@@ -181,7 +181,7 @@ def _make_plan(cfg: ExtractConfig, data: DataDir, group, identity: dict, backbon
     have_instr = set(group["instructions/instr_id"][:].tolist())
     new_views = [k for k in split_views(data, cfg.split) if k not in have_views]
     new_instr = [(ep.instr_id, ep.instruction) for ep in data.episodes(cfg.split) if ep.instr_id not in have_instr]
-    lengths = vlm.instruction_token_counts(backbone_dir, [t for _, t in new_instr]) if new_instr else []
+    lengths = instruction_token_counts(backbone_dir, [t for _, t in new_instr]) if new_instr else []
     n_views0 = int(group["views/latents"].shape[0])
     offsets0 = group["instructions/offsets"][:]
     return {
@@ -284,13 +284,13 @@ def _finalize(
 
 
 def run_extract(cfg: ExtractConfig) -> ExtractSummary:
-    from pipeline.vlm import backbone as vlm
     from pipeline.store.units import WorkerContext, run_units, source_fingerprint
+    from pipeline.vlm.presets import resolve_backbone
 
     t_start = time.perf_counter()
     data = DataDir(cfg.data_dir)
     data.episodes(cfg.split)  # validate the split before touching the store
-    backbone_dir = vlm.resolve_backbone(cfg.backbone, cfg.backbone_path)
+    backbone_dir = resolve_backbone(cfg.backbone, cfg.backbone_path)
     store = cfg.store
     if store.exists() and not (store / "zarr.json").is_file():
         raise InputError(store, "exists but is not a zarr store; choose another --store")

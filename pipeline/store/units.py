@@ -65,10 +65,10 @@ def _worker_state(ctx: WorkerContext):
     """Model, image source and data dir, loaded once per process."""
     import torch
 
-    from pipeline.vlm import backbone as vlm
+    from pipeline.vlm.backbone import FrozenVLM
 
     dtype = torch.bfloat16 if ctx.dtype == "bf16" else torch.float32
-    model = vlm.FrozenVLM.load(Path(ctx.backbone_dir), device=ctx.device, dtype=dtype)
+    model = FrozenVLM.load(Path(ctx.backbone_dir), device=ctx.device, dtype=dtype)
     return model, make_source(ctx.images, ctx.data_dir), DataDir(ctx.data_dir)
 
 

@@ -226,14 +226,14 @@ def pretrain_tiny(cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | Path
     `cfg.eval_split` views before and after; write the frozen result to `out_dir` (a backbone dir)."""
     import tempfile
 
-    from pipeline.vlm import backbone as vlm_mod
     from pipeline.demo import generate_world
+    from pipeline.vlm.backbone import FrozenVLM
 
     out_dir = Path(out_dir)
     if eval_dir is not None and not (Path(eval_dir) / "world").is_dir():
         raise InputError(Path(eval_dir) / "world", "not a demo world (captions are scored on demo-world views)")
     t0 = time.perf_counter()
-    vlm = vlm_mod.FrozenVLM.from_preset(base)
+    vlm = FrozenVLM.from_preset(base)
     rng = np.random.default_rng(cfg.seed)
     with tempfile.TemporaryDirectory(prefix="navgpt2-pretrain-world-") as tmp:
         world = Path(tmp) / "world"

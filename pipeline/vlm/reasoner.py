@@ -16,8 +16,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from pipeline.vlm import prompts
 from pipeline.store.images import ViewBatch
+from pipeline.vlm import prompts
 
 
 @dataclass(frozen=True)

@@ -13,8 +13,8 @@ Deviation on purpose: `tokenizers`' own trainers break frequency ties through ha
 different vocabularies (we saw it with WordPiece). We learn the BPE merges and the WordPiece vocabulary here, in
 plain Python with explicit tie-breaking, and hand them to `tokenizers` models: same code -> same tokenizer.json.
 
-This module must not import `transformers` (only pipeline/vlm/backbone.py does); vlm.py wraps these objects in HF fast
-tokenizers and saves them with the backbone.
+This module does not import `transformers`; pipeline/vlm/tiny.py wraps these objects in HF fast tokenizers and
+saves them with the backbone.
 """
 
 from __future__ import annotations

@@ -13,7 +13,9 @@ from cli import app
 from pipeline.common.errors import InputError
 from pipeline.r2r.navgpt_instruct import read_stage1_records
 from pipeline.tuning.stage1 import Stage1Config, ViewFeatures, batch_loss, record_targets, tune_qformer
-from pipeline.vlm.backbone import STAGE1_FILE, STAGE1_PREFIXES, STAGE1_WEIGHTS, FrozenVLM
+from pipeline.store.provenance import STAGE1_FILE
+from pipeline.vlm.backbone import FrozenVLM
+from pipeline.vlm.backbone_dir import STAGE1_PREFIXES, STAGE1_WEIGHTS
 
 CFG = Stage1Config(epochs=1, lr=1e-3, warmup_steps=2, batch_size=4, micro_batch=2, train_limit=8, val_limit=3,
                    val_max_new_tokens=6)  # fmt: skip
@@ -188,7 +190,7 @@ def test_cli_bad_input_is_one_line_exit_2(make, tiny_world, tmp_path):
 @pytest.mark.parametrize("family", ["t5", "llama"])
 def test_lm_loss_is_the_mean_target_token_cross_entropy(family, tmp_path, tiny_backbone):
     """FlanT5: encoder prompt, decoder labels; Vicuna: one causal sequence with the prompt masked out."""
-    from pipeline.vlm.backbone import build_tiny_backbone
+    from pipeline.vlm.tiny import build_tiny_backbone
 
     path = tiny_backbone if family == "t5" else build_tiny_backbone(tmp_path / "llama", seed=0, family="llama")
     vlm = FrozenVLM.load(path)

@@ -8,7 +8,8 @@ import pytest
 
 from pipeline.r2r.candidates import viewpoint_candidates
 from pipeline.demo.captions import DemoLabeller, Leads, ViewLabels
-from pipeline.vlm.backbone import FrozenVLM, resolve_backbone
+from pipeline.vlm.backbone import FrozenVLM
+from pipeline.vlm.presets import resolve_backbone
 
 
 def test_leads_name_the_target_room(tiny_world):

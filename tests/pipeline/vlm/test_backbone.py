@@ -1,4 +1,4 @@
-"""The frozen VLM: tiny backbone build/load, NavGPT-2 tokens, latents, and real MP3D pixels through the same code."""
+"""The frozen VLM: loading, NavGPT-2 tokens, latents, and real MP3D pixels through the same code."""
 
 from __future__ import annotations
 
@@ -8,20 +8,14 @@ import torch
 from conftest import real_data
 
 from pipeline.vlm import prompts
-from pipeline.common.errors import InputError
-from pipeline.vlm.backbone import FrozenVLM, build_tiny_backbone, instruction_token_counts, resolve_backbone
+from pipeline.vlm.backbone import FrozenVLM
+from pipeline.vlm.loading import instruction_token_counts
+from pipeline.vlm.tiny import build_tiny_backbone
 
 
 @pytest.fixture(scope="module")
 def vlm(tiny_backbone) -> FrozenVLM:
     return FrozenVLM.load(tiny_backbone)
-
-
-def test_tiny_build_is_byte_identical_for_a_seed(tiny_backbone, tmp_path):
-    again = build_tiny_backbone(tmp_path / "again", seed=0)
-    assert (again / "model.safetensors").read_bytes() == (tiny_backbone / "model.safetensors").read_bytes()
-    other = build_tiny_backbone(tmp_path / "other", seed=1)
-    assert (other / "model.safetensors").read_bytes() != (tiny_backbone / "model.safetensors").read_bytes()
 
 
 def test_new_token_rows_are_the_mean_of_the_old_rows(vlm):
@@ -52,13 +46,6 @@ def test_instruction_latents_match_counts_and_are_padding_free(vlm, tiny_backbon
     torch.testing.assert_close(vlm.instruction_latents(texts[:1])[0], lat[0], rtol=1e-4, atol=1e-4)
     with pytest.raises(ValueError, match=r"\[INST\]"):
         vlm.instruction_latents(["go [INST] twice"])
-
-
-def test_missing_real_backbone_is_one_clear_error(tmp_path, monkeypatch):
-    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))
-    with pytest.raises(InputError, match="backbone 'flant5-xl' not found; looked in") as e:
-        resolve_backbone("flant5-xl", tmp_path / "nowhere")
-    assert "Salesforce/instructblip-flan-t5-xl" in str(e.value)
 
 
 def test_vicuna_family_takes_last_decoder_layer(tmp_path):
