@@ -1,15 +1,12 @@
 """Compile to bytecode the installed modules navgpt2 imports, and only those (`make setup`, after
 `pip install --no-compile`).
 
-Why: pip byte-compiles every file it installs, ~12,000 here (torch and transformers alone ~5,300, most of them
-never imported), and that took 49 of the 69 s of the install on the 2-core development machine (2026-12-18).
-Where `PYTHONDONTWRITEBYTECODE` is set (it is on the development machine, and CI runs on one like it), nothing
-compiles a module at import either, so without any bytecode every process would recompile what it imports (~4 s
-per process for torch + transformers + dask). This imports what the commands and the tests use, the frozen VLM's
-lazily loaded transformers modules included (by loading the shipped `tiny` backbone), and compiles exactly the
-imported files that live in the environment's site-packages; anything missed is compiled in memory at import, as
-without it.
-The repository's own modules are left alone: the user's `PYTHONDONTWRITEBYTECODE` decides for those.
+It imports what the commands and the tests use, the frozen VLM's lazily loaded transformers modules included (by
+loading the shipped `tiny` backbone), and compiles exactly the imported files that live in the environment's
+site-packages; anything missed is compiled in memory at import, as without it. The repository's own modules are
+left alone: the user's `PYTHONDONTWRITEBYTECODE` decides for those. Why: pip would byte-compile every installed
+file, most of them never imported, and where `PYTHONDONTWRITEBYTECODE` is set nothing compiles a module at import,
+so without bytecode every process would recompile what it imports.
 
 Run: python -m tools.bytecode
 """

@@ -1,16 +1,9 @@
-"""Give freed heap memory back to the OS between training iterations (glibc `malloc_trim`), but only when it creeps.
+"""Give freed heap memory back to the OS between training iterations (glibc `malloc_trim`), only when the RSS creeps.
 
-Why: an iteration allocates and frees a few hundred MB of activations of shapes that change with every batch
-(episode lengths, map sizes). glibc keeps freed blocks in its heap, raises its mmap threshold after the first
-large frees, and the heap fragments, so a run's RSS crept up by ~0.25 GB per few iterations at XL width (measured
-2026-12-16: 2.63 -> 2.88 GB in 5 iterations). `malloc_trim(0)` releases the free pages (a few ms) and kept the
-between-iteration RSS flat at 2.0 GB. But every trim makes the next iteration page-fault its activations back in,
-and the RSS right after a trim is the wrong baseline: the next iteration always grows back past it by a whole
-iteration's activations. Measured from that baseline (the rule until 2026-12-18) the trimmer fired after every
-demo iteration: 96k page faults per iteration, and in a same-batch A/B an iteration right after a trim took
-1.17 s against 0.96 s (2026-12-18, AMD EPYC; the same loss to the last digit either way). So `HeapTrimmer` takes
-its baseline at the first call *after* a trim, when the activations are back, and trims only when the RSS creeps
-`slack` bytes above that.
+`HeapTrimmer` takes its baseline at the first call after a trim (or at the first call at all), when an iteration's
+activations are resident again, and trims only when the RSS has grown more than `slack` bytes above it. Why:
+activations whose shapes change with every batch fragment glibc's heap, and each trim makes the next iteration
+page-fault its activations back in, so a trim is worth it only once the heap has crept.
 A no-op where the C library is not glibc.
 """
 

@@ -1,10 +1,7 @@
 """Which compute dtype is fast here: bf16 autocast only where the hardware multiplies bf16 natively.
 
-Why: on a CPU with AMX-BF16 (Sapphire Rapids and later) bf16 GEMMs run ~7x faster than fp32, but on an
-AVX-512 CPU without AMX-BF16 or AVX512-BF16, oneDNN emulates bf16 and the same 2048^3 GEMM runs ~3x *slower*
-than fp32 (measured 2026-12-16 on an AVX-512 Xeon: fp32 89 GFLOP/s, bf16 31). A fixed bf16 default made every
-command several times slower on such a machine, so the defaults ask `bf16_is_fast` instead.
-
+`bf16_is_fast` says yes on a CUDA device that supports bf16 and on a CPU with AMX-BF16 or AVX512-BF16; anywhere
+else oneDNN emulates bf16 and it runs slower than fp32, so the defaults ask `bf16_is_fast` instead of assuming bf16.
 The answer is read from the CPU's feature flags (deterministic, no timing), or from `NAVGPT2_BF16=1|0`, which
 overrides it. What a run resolved is recorded in its config or store manifest, so a resumed run or a later
 evaluation computes in the same dtype on any machine.

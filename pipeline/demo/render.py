@@ -8,8 +8,8 @@ Speed: rays are cast on a grid `scale` (default 2) times coarser than the output
 viewpoint the primitives are culled to rooms within 5 doorways (`nearby_rooms`) and to faces that look at the
 camera, and per vertical strip of a view (4 per view) to those whose horizontal arc overlaps the strip. The face
 and arc culls are exact (pixel for pixel the same render); the room cull is not quite: a room more than 5
-doorways away, seen through a line of open doors, is left out (17 and 8 of 3,072 pixels in 2 of 16 views
-checked on the tiny world, 2026-12-18). It is part of what `RENDER_VERSION` "demo-render-1" names, so it stays.
+doorways away, seen through a line of open doors, is left out. It is part of what `RENDER_VERSION`
+"demo-render-1" names, so it stays.
 """
 
 from __future__ import annotations

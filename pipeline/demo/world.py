@@ -44,7 +44,7 @@ class SizeSpec:
 SIZES = {
     "default": SizeSpec(36, 6, 4, 29, 3, 30, 26, (2, 3, 3, 4), 0.6),
     "tiny": SizeSpec(3, 1, 1, 12, 4, 12, 10, (2, 2, 3, 3), 0.5),
-    # For data-scaling studies of the policy (README, "Where the vision gap is lost"): 4x the training houses
+    # For data-scaling studies of the policy (docs/experiments.md): 4x the training houses
     # and 3x the unseen ones. Houses are drawn in order from one generator, so its first 36 houses (and their
     # train / val_seen paths) are the default world's training houses.
     "large": SizeSpec(144, 18, 4, 29, 3, 30, 26, (2, 3, 3, 4), 0.6),

@@ -67,10 +67,9 @@ def _zarr():
 class LatentStore:
     """Read-only access to a finished store, with a bounded LRU cache of decompressed chunks.
 
-    512 MB by default: training draws episodes from every scan, so no cache of a sensible size holds its working
-    set (512 MB is ~10% of the 5.3 GB XL store; halving the cache from 1 GB changed an XL iteration's time by less
-    than the noise and brought training under 3 GB of RSS); evaluation batches episodes scan by scan
-    (`policy.predict.predict`), so its working set is a scan or two.
+    `cache_bytes` (512 MB by default) bounds the cache. Training draws episodes from every scan, so no cache of a
+    sensible size holds its working set; evaluation batches episodes scan by scan (`policy.predict.predict`), so
+    its working set is a scan or two.
     """
 
     def __init__(self, path: str | Path, cache_bytes: int = 1 << 29) -> None:

@@ -1,37 +1,29 @@
-"""The demo's stand-in for the public InstructBLIP checkpoint: the `tiny-random` InstructBLIP pre-trained, all of it,
-on the demo world's candidate views, then frozen and shipped as the `tiny` preset (`navgpt2 pretrain-tiny`).
+"""Pre-train the `tiny-random` InstructBLIP, all of it, on a demo world's candidate views, freeze it and write it as a
+backbone directory (`navgpt2 pretrain-tiny`); the shipped `tiny` presets are made this way.
 
-A randomly initialised frozen LLM cannot produce language and its latents carry only what random features keep,
-so on the demo world there would be nothing for stage 1 to unlock and little for the policy to ground. Here the
-model learns, with the LLM's own language-modelling loss, three instruction-following tasks on a view:
-- describe (Q-former text = the store's fixed view query, LLM prompt = the image slot alone, exactly the context
-  in which the store's view latents are taken): "This way leads to the kitchen. I can see a red table.";
+It stands in for the public InstructBLIP checkpoint: a randomly initialised frozen LLM produces no language, and its
+latents carry only what random features keep. The model learns, with the LLM's own language-modelling loss, four
+tasks:
+- describe a view (Q-former text = the store's fixed view query, LLM prompt = the image slot alone, exactly the
+  context in which the store's view latents are taken): "This way leads to the kitchen. I can see a red table.";
 - where does this direction lead: "To the kitchen.";
-- which objects are visible: "I can see a red table." / "I see no furniture."
-Targets come from `pipeline.demo.captions` (the renderer's own ray caster). The views are those of a *separate*
-demo world (seed 1000 by default, generated into a temporary dir), so every house of the default demo world -
-train, val_seen and val_unseen alike - is as new to the VLM as Matterport3D is to the public InstructBLIP; a VLM
-pre-trained on the policy's own training houses would give it clean latents there and noisier ones on unseen
-houses (we measured that: val_seen SR up, val_unseen SR down).
+- which objects are visible: "I can see a red table." / "I see no furniture.";
+- text only, the demo's language of reasoning (as the public FlanT5 brings its English): the stage-1 prompt of a
+  NavGPT-Instruct record with every image slot left empty, target its `llm_thought`. Which room a candidate leads
+  to is in the views, which the LLM gets only through the Q-former: that stays for stage 1 to learn.
+Targets come from `pipeline.demo.captions` (the renderer's own ray caster). The views and records are those of a
+separate demo world (`PretrainConfig.world_seed`, generated into a temporary dir), so every house of the default
+demo world, train, val_seen and val_unseen alike, is as new to the VLM as Matterport3D is to the public
+InstructBLIP (pre-training on the policy's training houses would give it cleaner latents there than on unseen ones).
 
-A fourth task gives the LLM the demo's language of reasoning, as the public FlanT5 brings its English: text only,
-the stage-1 prompt of a NavGPT-Instruct record of that separate world with every image slot left empty, target its
-`llm_thought`. Without images the LLM can only learn the wording and what the instruction and the headings tell;
-which room each candidate leads to is in the views, which it gets only through the Q-former - what stage 1 has to
-learn. Same data, seed and thread count -> the same weights (no dropout, fixed sample order).
+With `align_weight` > 0, `alignment_loss` puts view latents and instruction latents in one space, as the policy
+reads them: the LLM-encoder states at a view's 32 placeholders (the store's view latent) and those of a phrase
+naming one thing the view shows ("the kitchen", "the red table"), encoded in the navigation prompt exactly as an
+instruction is, are pulled together against the other views and phrases of the batch (symmetric InfoNCE,
+CLIP-style, several positives per row): our small counterpart of the image-text contrastive part of BLIP-2's
+pre-training, which gives the public InstructBLIP its shared space.
 
-An alignment loss (`alignment_loss`, weight `align_weight`) puts the view latents and the instruction latents in one
-space, as the policy reads them: the LLM-encoder states at a view's 32 placeholders (the store's view latent) and
-those of a phrase naming one thing the view shows ("the kitchen", "the red table"), encoded in the navigation
-prompt exactly as an instruction is, are pulled together against the other views and phrases of the batch
-(symmetric InfoNCE, CLIP-style, several positives per row). Without it the tiny VLM *says* where a view leads, but
-its view latents and the words of an instruction live in unrelated spaces: with perfect (oracle) view latents in
-such a space the policy gained nothing over the blind control, with view and word latents in one space it gained
-7-13 SR (README, "Where the vision gap is lost"). The public InstructBLIP gets a shared space from its own
-image-text pre-training (BLIP-2 stage 1: image-text contrastive + matching + generation); this is our small
-counterpart of the contrastive part. Measured (README): with weight 1 the nearest fact phrase of an unseen view is
-one of its facts 82% of the time (3% without), and the policy trained on those latents is still no better than
-the blind one on unseen houses, so the shipped `tiny` keeps weight 0 and every figure measured with it.
+Same data, seed and thread count -> the same weights (no dropout, fixed sample order).
 """
 
 from __future__ import annotations
