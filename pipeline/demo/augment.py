@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.demo.episodes import r2r_record, sample_paths
-from pipeline.demo.world import SIZES, make_houses, read_stats
 from pipeline.common.errors import InputError
 from pipeline.common.jsonio import atomic_write_bytes
+from pipeline.demo.episodes import r2r_record, sample_paths
+from pipeline.demo.world import SIZES, make_houses, read_stats
 
 AUG_SPLIT = "aug"
 AUG_ID_BASE = 500_000  # path ids after the world's own (which count up from 1000 * (seed % 1000))

@@ -12,10 +12,10 @@ from collections import Counter
 from pathlib import Path
 from typing import NamedTuple
 
-from pipeline.r2r.candidates import view_heading_elevation, viewpoint_candidates
-from pipeline.r2r.datadir import DataDir
 from pipeline.demo.geometry import cast
 from pipeline.demo.render import DemoRenderer, camera_rays
+from pipeline.r2r.candidates import view_heading_elevation, viewpoint_candidates
+from pipeline.r2r.datadir import DataDir
 
 GRID = (24, 18)  # rays per view (width, height) for the object labels
 MIN_HITS = 4  # an object counts as shown when it covers at least this many rays (~1% of the view)

@@ -12,10 +12,10 @@ from functools import cached_property
 import networkx as nx
 import numpy as np
 
-from pipeline.r2r.candidates import scan_candidates
-from pipeline.r2r.connectivity import Connectivity
 from pipeline.demo.geometry import Scene, build_scene
 from pipeline.demo.language import Segment, instructions, segments
+from pipeline.r2r.candidates import scan_candidates
+from pipeline.r2r.connectivity import Connectivity
 from pipeline.r2r.graph import NavGraph, build_graph
 
 MIN_VPS, MAX_VPS = 4, 7
@@ -153,7 +153,7 @@ def sample_paths(house: House, counts: list[int], rng: np.random.Generator, next
                     instructions(house.world, segs, rng),
                     segs,
                     house.length_m(path),
-                )  # fmt: skip
+                )
             )
             next_id += 1
         k += c

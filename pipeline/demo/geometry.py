@@ -44,11 +44,24 @@ class Scene:
     def select(self, kx: np.ndarray, ky: np.ndarray, kp: np.ndarray, kb: np.ndarray, kc: np.ndarray) -> Scene:
         """The primitives picked by one boolean mask per group."""
         return Scene(
-            self.xwalls[kx], self.xwall_rgb[kx], self.xwall_room[kx], self.ywalls[ky], self.ywall_rgb[ky],
-            self.patches[kp], self.patch_rgb[kp], self.boxes[kb], self.box_rgb[kb], self.box_ids[kb],
-            self.cyls[kc], self.cyl_rgb[kc], self.cyl_ids[kc],
-            self.ywall_room[ky], self.patch_room[kp], self.box_room[kb], self.cyl_room[kc],
-        )  # fmt: skip
+            xwalls=self.xwalls[kx],
+            xwall_rgb=self.xwall_rgb[kx],
+            xwall_room=self.xwall_room[kx],
+            ywalls=self.ywalls[ky],
+            ywall_rgb=self.ywall_rgb[ky],
+            patches=self.patches[kp],
+            patch_rgb=self.patch_rgb[kp],
+            boxes=self.boxes[kb],
+            box_rgb=self.box_rgb[kb],
+            box_ids=self.box_ids[kb],
+            cyls=self.cyls[kc],
+            cyl_rgb=self.cyl_rgb[kc],
+            cyl_ids=self.cyl_ids[kc],
+            ywall_room=self.ywall_room[ky],
+            patch_room=self.patch_room[kp],
+            box_room=self.box_room[kb],
+            cyl_room=self.cyl_room[kc],
+        )
 
     def subset(self, rooms: np.ndarray, eye: np.ndarray) -> Scene:
         """Primitives of the given rooms that can face a camera at `eye` (one-sided back-face culling)."""
@@ -171,10 +184,24 @@ def build_scene(world: dict) -> Scene:
         return np.asarray(rows, dtype=np.int64)
 
     return Scene(
-        arr(xw, 6), arr(xrgb, 3), ints(xroom), arr(yw, 6), arr(yrgb, 3), arr(pt, 8), arr(prgb, 3),
-        arr(boxes, 6), arr(brgb, 3), ints(bids), arr(cyls, 5), arr(crgb, 3), ints(cids),
-        ints(yroom), ints(proom), ints(broom), ints(croom),
-    )  # fmt: skip
+        xwalls=arr(xw, 6),
+        xwall_rgb=arr(xrgb, 3),
+        xwall_room=ints(xroom),
+        ywalls=arr(yw, 6),
+        ywall_rgb=arr(yrgb, 3),
+        patches=arr(pt, 8),
+        patch_rgb=arr(prgb, 3),
+        boxes=arr(boxes, 6),
+        box_rgb=arr(brgb, 3),
+        box_ids=ints(bids),
+        cyls=arr(cyls, 5),
+        cyl_rgb=arr(crgb, 3),
+        cyl_ids=ints(cids),
+        ywall_room=ints(yroom),
+        patch_room=ints(proom),
+        box_room=ints(broom),
+        cyl_room=ints(croom),
+    )
 
 
 def nearby_rooms(world: dict, rooms: list[int], hops: int = 5) -> np.ndarray:
@@ -279,21 +306,30 @@ def cast(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray
     return best_t, best_rgb, best_id
 
 
-def object_visible(scene: Scene, world: dict, eye: np.ndarray, heading_rad: float, obj_id: int,
-                   half_fov_rad: float = np.radians(60), max_dist_m: float = 9.0) -> bool:  # fmt: skip
+def object_visible(
+    scene: Scene,
+    world: dict,
+    eye: np.ndarray,
+    heading_rad: float,
+    obj_id: int,
+    half_fov_rad: float = np.radians(60),
+    max_dist_m: float = 9.0,
+) -> bool:
     """True when rays from `eye` to a few points of the object hit it first, within the horizontal fov.
     Memoised per scene (`Scene.visible_memo`); the scene and `world` must not change after the first call."""
     eye_arr = np.asarray(eye)
     key = (eye_arr.dtype.str, eye_arr.tobytes(), float(heading_rad), obj_id, float(half_fov_rad), float(max_dist_m))
     hit = scene.visible_memo.get(key)
     if hit is None:
-        hit = scene.visible_memo[key] = _object_visible(scene, world, eye_arr, heading_rad, obj_id, half_fov_rad,
-                                                        max_dist_m)  # fmt: skip
+        hit = scene.visible_memo[key] = _object_visible(
+            scene, world, eye_arr, heading_rad, obj_id, half_fov_rad, max_dist_m
+        )
     return hit
 
 
-def _object_visible(scene: Scene, world: dict, eye: np.ndarray, heading_rad: float, obj_id: int,
-                    half_fov_rad: float, max_dist_m: float) -> bool:  # fmt: skip
+def _object_visible(
+    scene: Scene, world: dict, eye: np.ndarray, heading_rad: float, obj_id: int, half_fov_rad: float, max_dist_m: float
+) -> bool:
     obj = world["objects"][obj_id]
     c, s = np.asarray(obj["center"], dtype=np.float64), np.asarray(obj["size"], dtype=np.float64)
     offsets = np.array([[0, 0, 0], [0.3, 0, 0], [-0.3, 0, 0], [0, 0.3, 0], [0, -0.3, 0], [0, 0, 0.3]])

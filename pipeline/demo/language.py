@@ -113,8 +113,9 @@ def segments(world: dict, scene: Scene, path: list[int], heading0: float) -> lis
     return out
 
 
-def _stop(world: dict, scene: Scene, vps: list[dict], pos: np.ndarray, heads: list[float], cur: int,
-          named: set[int]) -> Segment:  # fmt: skip
+def _stop(
+    world: dict, scene: Scene, vps: list[dict], pos: np.ndarray, heads: list[float], cur: int, named: set[int]
+) -> Segment:
     goal, n = vps[-1], len(vps) - 1
     if goal["room"] is None:
         door_rooms = world["doors"][goal["door"]]["rooms"]
@@ -124,8 +125,9 @@ def _stop(world: dict, scene: Scene, vps: list[dict], pos: np.ndarray, heads: li
     room = world["rooms"][goal["room"]]
     near = sorted(
         (float(np.linalg.norm(np.array(o["center"][:2]) - pos[-1, :2])), o["id"])
-        for o in world["objects"] if o["room"] == goal["room"] and o["id"] not in named
-    )  # fmt: skip
+        for o in world["objects"]
+        if o["room"] == goal["room"] and o["id"] not in named
+    )
     for dist, oid in near:
         if dist < 2.3 and any(object_visible(scene, world, pos[k], heads[k], oid) for k in (n - 1, n)):
             return Segment("stop_obj", n, room["type"], oid, "")

@@ -171,16 +171,18 @@ def make_house(rng: np.random.Generator, two_floors: bool, n_rows: int = 2, n_co
         room = _room(len(rooms), "stairs", 0, [xs[c], ys[r], xs[c + 1], ys[r + 1]], rng)
         room["ceiling_z"] = 2 * LEVEL_HEIGHT_M
         x0, x1 = room["rect"][0], room["rect"][2]
-        room["slope"] = {"x_start": round(x0 + STAIR_LANDING_M, 3), "x_end": round(x1 - STAIR_LANDING_M, 3),
-                         "rise": LEVEL_HEIGHT_M}  # fmt: skip
+        room["slope"] = {
+            "x_start": round(x0 + STAIR_LANDING_M, 3),
+            "x_end": round(x1 - STAIR_LANDING_M, 3),
+            "rise": LEVEL_HEIGHT_M,
+        }
         rooms.append(room)
         yc = round(float(rng.uniform(ys[r] + 1.5, ys[r + 1] - 1.5)), 3)
         low, high = cell_room[(0, r, c - 1)], cell_room[(1, r, c + 1)]
         half = DOOR_WIDTH_M / 2
-        doors.append({"rooms": sorted([low, room["id"]]), "segment": [x0, yc - half, x0, yc + half],
-                      "z": [0.0, DOOR_HEIGHT_M]})  # fmt: skip
-        doors.append({"rooms": sorted([high, room["id"]]), "segment": [x1, yc - half, x1, yc + half],
-                      "z": [LEVEL_HEIGHT_M, LEVEL_HEIGHT_M + DOOR_HEIGHT_M]})  # fmt: skip
+        lower_z, upper_z = [0.0, DOOR_HEIGHT_M], [LEVEL_HEIGHT_M, LEVEL_HEIGHT_M + DOOR_HEIGHT_M]
+        doors.append({"rooms": sorted([low, room["id"]]), "segment": [x0, yc - half, x0, yc + half], "z": lower_z})
+        doors.append({"rooms": sorted([high, room["id"]]), "segment": [x1, yc - half, x1, yc + half], "z": upper_z})
     for i, d in enumerate(doors):
         d["id"] = i
     return {"rooms": rooms, "doors": doors, "levels": len(levels)}
@@ -267,8 +269,10 @@ def _place(room: dict, kind: str, taken: list, footprints: list, rng: np.random.
         gap = 0.02 if shape == "wall" else 0.15
         inward = [x0 + gap, x1 - gap - depth, y0 + gap, y1 - gap - depth][side]
         box = [inward, lo, inward + depth, hi] if side < 2 else [lo, inward, hi, inward + depth]
-        if any(box[0] < b[2] + 0.1 and box[2] > b[0] - 0.1 and box[1] < b[3] + 0.1 and box[3] > b[1] - 0.1
-               for b in footprints):  # fmt: skip
+        if any(
+            box[0] < b[2] + 0.1 and box[2] > b[0] - 0.1 and box[1] < b[3] + 0.1 and box[3] > b[1] - 0.1
+            for b in footprints
+        ):
             continue
         taken.append((side, lo, hi))
         footprints.append(box)

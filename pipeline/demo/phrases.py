@@ -3,12 +3,25 @@
 from __future__ import annotations
 
 TURN = {
-    "straight": ("walk straight ahead", "go forward", "head straight on", "move straight ahead", "walk forward",
-                 "go straight"),
+    "straight": (
+        "walk straight ahead",
+        "go forward",
+        "head straight on",
+        "move straight ahead",
+        "walk forward",
+        "go straight",
+    ),
     "left": ("turn left", "make a left", "take a left turn", "turn to your left", "face left", "go left"),
     "right": ("turn right", "make a right", "take a right turn", "turn to your right", "face right", "go right"),
-    "around": ("turn around", "turn back", "spin around", "do a u-turn", "face the other way", "turn all the way around"),
-}  # fmt: skip
+    "around": (
+        "turn around",
+        "turn back",
+        "spin around",
+        "do a u-turn",
+        "face the other way",
+        "turn all the way around",
+    ),
+}
 START = (
     "{turn}",
     "standing in the {room}, {turn}",
@@ -40,12 +53,19 @@ ENTER = (
     "cross into the {room}",
 )
 ENTER_OBJ = (
-    "walk into the {room} with the {obj}", "enter the {room} where the {obj} is", "go into the {room}, you will see the {obj}",
-    "head into the {room} that has the {obj}", "step into the {room} toward the {obj}", "continue into the {room} with the {obj}",
-    "go through the doorway into the {room} with the {obj} in it", "move into the {room} and look for the {obj}",
-    "proceed into the {room}, where there is a {obj}", "make your way into the {room} with the {obj}",
-    "walk through the door to the {room} containing the {obj}", "enter the {room} and head toward the {obj}",
-)  # fmt: skip
+    "walk into the {room} with the {obj}",
+    "enter the {room} where the {obj} is",
+    "go into the {room}, you will see the {obj}",
+    "head into the {room} that has the {obj}",
+    "step into the {room} toward the {obj}",
+    "continue into the {room} with the {obj}",
+    "go through the doorway into the {room} with the {obj} in it",
+    "move into the {room} and look for the {obj}",
+    "proceed into the {room}, where there is a {obj}",
+    "make your way into the {room} with the {obj}",
+    "walk through the door to the {room} containing the {obj}",
+    "enter the {room} and head toward the {obj}",
+)
 PASS = (
     "walk past the {obj}",
     "go past the {obj}",
@@ -75,11 +95,19 @@ TURN_AT = (
     "curve to the {dir}",
 )
 TURN_AT_OBJ = (
-    "turn {dir} toward the {obj}", "make a {dir} toward the {obj}", "take a {dir} and head for the {obj}",
-    "go {dir} toward the {obj}", "veer {dir} to the {obj}", "bear {dir} toward the {obj}", "turn {dir} to face the {obj}",
-    "swing {dir} toward the {obj}", "head {dir} to the {obj}", "make a {dir} turn toward the {obj}",
-    "turn to the {dir} and walk to the {obj}", "go {dir} in the direction of the {obj}",
-)  # fmt: skip
+    "turn {dir} toward the {obj}",
+    "make a {dir} toward the {obj}",
+    "take a {dir} and head for the {obj}",
+    "go {dir} toward the {obj}",
+    "veer {dir} to the {obj}",
+    "bear {dir} toward the {obj}",
+    "turn {dir} to face the {obj}",
+    "swing {dir} toward the {obj}",
+    "head {dir} to the {obj}",
+    "make a {dir} turn toward the {obj}",
+    "turn to the {dir} and walk to the {obj}",
+    "go {dir} in the direction of the {obj}",
+)
 STAIRS_UP = (
     "go up the stairs",
     "climb the stairs",
@@ -152,7 +180,15 @@ STOP_ROOM = (
 )
 JOINERS = (", then ", ". ", " and ", ". Next, ", ". After that, ", ", and then ", ". Then ", "; ")
 KINDS = {
-    "start": START, "enter": ENTER, "enter_obj": ENTER_OBJ, "pass": PASS, "turn": TURN_AT, "turn_obj": TURN_AT_OBJ,
-    "stairs_up": STAIRS_UP, "stairs_down": STAIRS_DOWN, "stop_obj": STOP_OBJ, "stop_door": STOP_DOOR,
+    "start": START,
+    "enter": ENTER,
+    "enter_obj": ENTER_OBJ,
+    "pass": PASS,
+    "turn": TURN_AT,
+    "turn_obj": TURN_AT_OBJ,
+    "stairs_up": STAIRS_UP,
+    "stairs_down": STAIRS_DOWN,
+    "stop_obj": STOP_OBJ,
+    "stop_door": STOP_DOOR,
     "stop_room": STOP_ROOM,
-}  # fmt: skip
+}

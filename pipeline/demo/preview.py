@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.r2r.candidates import view_heading_elevation
 from pipeline.demo.render import DemoRenderer
+from pipeline.r2r.candidates import view_heading_elevation
 
 
 def _plan(ax, world: dict, conn: list[dict], episode: dict | None, level: int) -> None:

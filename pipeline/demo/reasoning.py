@@ -8,11 +8,11 @@ import math
 
 import numpy as np
 
-from pipeline.r2r.candidates import relative_heading
 from pipeline.demo.episodes import House, PathRecord
 from pipeline.demo.geometry import object_visible
 from pipeline.demo.language import articles, object_name, travel_headings, wrap
 from pipeline.demo.phrases import KINDS
+from pipeline.r2r.candidates import relative_heading
 
 
 def _direction(rel_rad: float) -> str:
@@ -62,10 +62,12 @@ def stage1_record(house: House, rec: PathRecord, step: int, instruction: str) ->
     cands = house.candidates[vp_id]
     index = house.graph.index
     candidate = {
-        c.viewpoint: {"viewID": int(c.view_index),
-                      "heading": round(math.degrees(relative_heading(c.heading_rad, agent_heading)), 2)}
+        c.viewpoint: {
+            "viewID": int(c.view_index),
+            "heading": round(math.degrees(relative_heading(c.heading_rad, agent_heading)), 2),
+        }
         for c in cands
-    }  # fmt: skip
+    }
     eye = house.positions[vi]
     seen = []
     for o in w["objects"]:
@@ -95,8 +97,10 @@ def stage1_record(house: House, rec: PathRecord, step: int, instruction: str) ->
         if current.room
         else "my goal"
     )
-    parts.append(f"Moving {_direction(rel_t)} toward {_where_to(house, target)} brings me closer to {goal_hint}, "
-                 f"so I choose the candidate at {math.degrees(rel_t):.0f} degrees.")  # fmt: skip
+    parts.append(
+        f"Moving {_direction(rel_t)} toward {_where_to(house, target)} brings me closer to {goal_hint}, "
+        f"so I choose the candidate at {math.degrees(rel_t):.0f} degrees."
+    )
     return {
         "scan": house.scan,
         "viewpoint": vp_id,

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.demo.geometry import FAR_M, Scene, build_scene, cast, nearby_rooms
 from pipeline.common.jsonio import read_json
+from pipeline.demo.geometry import FAR_M, Scene, build_scene, cast, nearby_rooms
 
 RENDER_VERSION = "demo-render-1"
 VFOV_RAD = math.radians(60.0)
@@ -97,8 +97,9 @@ class DemoRenderer:
             self._fingerprint = f"{RENDER_VERSION}:scale{self.scale}:{h.hexdigest()[:16]}"
         return self._fingerprint
 
-    def render(self, scan: str, viewpoint: str, heading_rad: float, elevation_rad: float,
-               width: int, height: int) -> np.ndarray:  # fmt: skip
+    def render(
+        self, scan: str, viewpoint: str, heading_rad: float, elevation_rad: float, width: int, height: int
+    ) -> np.ndarray:
         eye = self.world(scan)[2][viewpoint]
         s = self.scale
         w, h = -(-width // s), -(-height // s)
@@ -112,8 +113,8 @@ class DemoRenderer:
             edge = rays[:, [a, b - 1]].reshape(-1, 3)  # a strip's outer columns bound its horizontal arc
             rel = (np.arctan2(edge[:, 0], edge[:, 1]) - heading_rad + np.pi) % (2 * np.pi) - np.pi
             lo, hi = float(rel.min()), float(rel.max())
-            scene = local if max(-lo, hi) >= np.pi / 2 else local.in_view(spans, heading_rad + (lo + hi) / 2,
-                                                                           (hi - lo) / 2 + 0.02)  # fmt: skip
+            mid_rad, half_width_rad = heading_rad + (lo + hi) / 2, (hi - lo) / 2 + 0.02
+            scene = local if max(-lo, hi) >= np.pi / 2 else local.in_view(spans, mid_rad, half_width_rad)
             ts, rs, _ = cast(scene, eye, np.ascontiguousarray(rays[:, a:b]).reshape(-1, 3))
             t[:, a:b], rgb[:, a:b] = ts.reshape(h, b - a), rs.reshape(h, b - a, 3)
         img = shade(t.reshape(-1), rgb.reshape(-1, 3)).reshape(h, w, 3)

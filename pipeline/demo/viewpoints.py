@@ -132,12 +132,13 @@ def connectivity_records(vps: list[dict], edges: list[tuple[int, int]]) -> list[
     out = []
     for i, v in enumerate(vps):
         x, y, z = v["position"]
-        out.append({
+        record = {
             "image_id": v["id"],
             "pose": [1.0, 0.0, 0.0, x, 0.0, 1.0, 0.0, y, 0.0, 0.0, 1.0, z, 0.0, 0.0, 0.0, 1.0],
             "included": True,
             "unobstructed": [bool(b) for b in adj[i]],
             "visible": [bool(b) for b in (adj[i] | same_level[i]) & (np.arange(n) != i)],
             "height": CAMERA_HEIGHT_M,
-        })  # fmt: skip
+        }
+        out.append(record)
     return out

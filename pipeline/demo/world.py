@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.common.errors import InputError
 from pipeline.demo.episodes import House, PathRecord, plausible_share, r2r_record, sample_paths
 from pipeline.demo.layout import furnish, make_house
 from pipeline.demo.reasoning import stage1_records
 from pipeline.demo.viewpoints import connectivity_records, edges_of, place_viewpoints
-from pipeline.common.errors import InputError
 
 log = logging.getLogger(__name__)
 WORLD_VERSION = 1
@@ -185,15 +185,21 @@ def _stats(seed: int, size: str, houses: list[House], records: dict, navgpt: dic
     summary = {"min": float(np.min(lengths)), "mean": float(np.mean(lengths)), "max": float(np.max(lengths))}
     hop_summary = {"min": float(np.min(hops)), "mean": float(np.mean(hops)), "max": float(np.max(hops))}
     return WorldStats(
-        seed=seed, size=size, houses=len(houses), viewpoints=n_vp, mean_candidates=round(n_cand / n_vp, 4),
+        seed=seed,
+        size=size,
+        houses=len(houses),
+        viewpoints=n_vp,
+        mean_candidates=round(n_cand / n_vp, 4),
         episodes={s: sum(len(r.instructions) for _, r in records[s]) for s in SPLITS},
         paths={s: len(records[s]) for s in SPLITS},
         path_length_m={k: round(v, 4) for k, v in summary.items()},
         path_viewpoints={k: round(v, 4) for k, v in hop_summary.items()},
-        vocabulary=len(words), plausible_share=round(hit / max(total, 1), 4),
+        vocabulary=len(words),
+        plausible_share=round(hit / max(total, 1), 4),
         navgpt_records={k: len(v) for k, v in navgpt.items()},
-        stop_kinds=dict(sorted(stops.items())), stairs_paths=stairs,
-    )  # fmt: skip
+        stop_kinds=dict(sorted(stops.items())),
+        stairs_paths=stairs,
+    )
 
 
 def read_stats(out: Path) -> WorldStats | None:

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.common.errors import InputError
-from pipeline.r2r.graph import NavGraph
 from pipeline.common.jsonio import read_json
+from pipeline.r2r.graph import NavGraph
 
 
 @dataclass(frozen=True)

@@ -8,9 +8,9 @@ from __future__ import annotations
 from functools import cache
 from pathlib import Path
 
+from pipeline.common.errors import InputError
 from pipeline.r2r.annotations import Episode, read_episodes
 from pipeline.r2r.connectivity import read_connectivity
-from pipeline.common.errors import InputError
 from pipeline.r2r.graph import NavGraph, build_graph
 
 SPLITS = ("train", "val_seen", "val_unseen", "test")

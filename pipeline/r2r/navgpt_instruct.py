@@ -66,6 +66,13 @@ def read_stage1_records(path: str | Path, known_scan=None) -> list[Stage1Record]
             if not _is_num(c["heading"]):
                 raise InputError(path, "expected a finite number (degrees)", record=r, field=f"{where}.heading")
             cands.append((vp, v, float(c["heading"])))
-        out.append(Stage1Record(item["scan"], item["viewpoint"], item["instruction"], tuple(cands), item["llm_thought"],
-                                str(item.get("sample_id", r))))  # fmt: skip
+        record = Stage1Record(
+            scan=item["scan"],
+            viewpoint=item["viewpoint"],
+            instruction=item["instruction"],
+            candidates=tuple(cands),
+            thought=item["llm_thought"],
+            sample_id=str(item.get("sample_id", r)),
+        )
+        out.append(record)
     return out

@@ -12,10 +12,10 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from pipeline.r2r.annotations import Episode
 from pipeline.common.errors import InputError
-from pipeline.r2r.graph import NavGraph
 from pipeline.common.jsonio import read_json
+from pipeline.r2r.annotations import Episode
+from pipeline.r2r.graph import NavGraph
 
 
 def _is_number(x: object) -> bool:

@@ -24,13 +24,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from pipeline.r2r.candidates import viewpoint_candidates
-from pipeline.r2r.datadir import DataDir
 from pipeline.common.errors import InputError
 from pipeline.common.jsonio import atomic_write_json, read_json
-from pipeline.store.provenance import backbone_fingerprint, code_version, file_sha256
 from pipeline.common.precision import default_compute_dtype
-from pipeline.vlm.prompts import INSTRUCTION_TEMPLATE, VIEW_QUERY, view_prompt
+from pipeline.r2r.candidates import viewpoint_candidates
+from pipeline.r2r.datadir import DataDir
 from pipeline.store.latents import (
     IDENTITY_KEYS,
     MANIFEST_FILE,
@@ -40,6 +38,8 @@ from pipeline.store.latents import (
     token_chunk_rows,
     view_chunk_rows,
 )
+from pipeline.store.provenance import backbone_fingerprint, code_version, file_sha256
+from pipeline.vlm.prompts import INSTRUCTION_TEMPLATE, VIEW_QUERY, view_prompt
 
 log = logging.getLogger(__name__)
 PENDING_FILE = "_pending.json"

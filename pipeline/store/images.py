@@ -15,8 +15,8 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
-from pipeline.r2r.candidates import N_VIEWS, view_heading_elevation
 from pipeline.common.errors import InputError
+from pipeline.r2r.candidates import N_VIEWS, view_heading_elevation
 
 
 class ViewBatch(NamedTuple):
@@ -120,8 +120,11 @@ class ImageDirSource:
             except (OSError, UnidentifiedImageError, SyntaxError, ValueError) as e:
                 raise InputError(path, f"unreadable image ({type(e).__name__}: {e})") from None
             if first is not None and img.shape != first:
-                raise InputError(path, f"image is {img.shape[1]}x{img.shape[0]}, the viewpoint's first view is "
-                                 f"{first[1]}x{first[0]}; all views must share one size (MatterSim: 640x480)")  # fmt: skip
+                raise InputError(
+                    path,
+                    f"image is {img.shape[1]}x{img.shape[0]}, the viewpoint's first view is "
+                    f"{first[1]}x{first[0]}; all views must share one size (MatterSim: 640x480)",
+                )
             first = img.shape
             views.append(img)
         return ViewBatch(np.stack(views), None)
@@ -226,9 +229,11 @@ class LMDBFeatureSource:
             feats = np.frombuffer(value["data"], dtype=np.dtype(dtype))
             if feats.size != int(np.prod(shape)):
                 raise InputError(
-                    self.path, f"value holds {feats.size} {dtype} numbers, its shape {list(shape)} needs "
-                    f"{int(np.prod(shape))}", record=key, field="shape",
-                )  # fmt: skip
+                    self.path,
+                    f"value holds {feats.size} {dtype} numbers, its shape {list(shape)} needs {int(np.prod(shape))}",
+                    record=key,
+                    field="shape",
+                )
             feats = feats.reshape(shape)
         except (KeyError, TypeError, ValueError, AttributeError, msgpack.ExtraData) as e:
             raise InputError(

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.r2r.datadir import DataDir
 from pipeline.common.errors import InputError
-from pipeline.store.extract import _create_store, _open_rw, split_views
 from pipeline.common.jsonio import atomic_write_json
+from pipeline.r2r.datadir import DataDir
+from pipeline.store.extract import _create_store, _open_rw, split_views
 from pipeline.store.latents import MANIFEST_FILE, N_QUERY, SCHEMA_VERSION, STORAGE_DTYPE
 
 log = logging.getLogger(__name__)

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.r2r.candidates import viewpoint_candidates
-from pipeline.r2r.datadir import DataDir
 from pipeline.common.errors import InputError
 from pipeline.common.jsonio import read_json
+from pipeline.r2r.candidates import viewpoint_candidates
+from pipeline.r2r.datadir import DataDir
 
 log = logging.getLogger(__name__)
 
@@ -124,9 +124,12 @@ def load_view_inputs(ctx: WorkerContext, chunk: int) -> ViewInputs:
         if batch.vit_features is not None:
             shape = tuple(batch.vit_features.shape[1:])
             if shape != (model.n_patches, model.vision_hidden):
-                raise InputError(ctx.images, f"features of shape {shape}, expected ({model.n_patches}, "
-                                 f"{model.vision_hidden}) for backbone {model.name} (tokens x ViT width)",
-                                 record=f"{scan}_{vp}")  # fmt: skip
+                raise InputError(
+                    ctx.images,
+                    f"features of shape {shape}, expected ({model.n_patches}, {model.vision_hidden}) for backbone "
+                    f"{model.name} (tokens x ViT width)",
+                    record=f"{scan}_{vp}",
+                )
             feats.extend(batch.vit_features[pick])
         else:
             pixels.extend(batch.pixels[pick])
@@ -134,8 +137,8 @@ def load_view_inputs(ctx: WorkerContext, chunk: int) -> ViewInputs:
     bs = ctx.batch_size
     if feats:
         return ViewInputs(chunk, lo, hi, [np.stack(feats[b : b + bs]) for b in range(0, len(feats), bs)], True)
-    return ViewInputs(chunk, lo, hi, [model.preprocess(list(pixels[b : b + bs])) for b in range(0, len(pixels), bs)],
-                      False)  # fmt: skip
+    batches = [model.preprocess(list(pixels[b : b + bs])) for b in range(0, len(pixels), bs)]
+    return ViewInputs(chunk, lo, hi, batches, False)
 
 
 def write_view_unit(ctx: WorkerContext, inputs: ViewInputs) -> int:

@@ -14,8 +14,10 @@ from collections.abc import Iterable
 from typing import NamedTuple
 
 _SENTENCES = re.compile(r"[^.!?]+[.!?]?")
-_DECISION = re.compile(r"\b(?:choose|chose|select|go|going|move|moving|head|heading|take|pick|proceed|walk|enter|toward|towards)\b",
-                       re.IGNORECASE)  # fmt: skip
+_DECISION = re.compile(
+    r"\b(?:choose|chose|select|go|going|move|moving|head|heading|take|pick|proceed|walk|enter|toward|towards)\b",
+    re.IGNORECASE,
+)
 
 
 class Grounding(NamedTuple):

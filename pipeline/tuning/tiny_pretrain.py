@@ -39,11 +39,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.vlm import prompts
-from pipeline.demo.captions import DemoLabeller, ViewLabels
 from pipeline.common.errors import InputError
 from pipeline.common.precision import bf16_is_fast
+from pipeline.demo.captions import DemoLabeller, ViewLabels
 from pipeline.tuning.optim import param_groups, warmup_cosine_lr
+from pipeline.vlm import prompts
 
 log = logging.getLogger(__name__)
 
@@ -67,7 +67,8 @@ class PretrainConfig:
     max_views: int = 0  # training views kept (0 = all; a seeded subset, for tests)
     align_weight: float = 0.0  # view-phrase alignment loss weight (0, the shipped `tiny`: captions and reasoning only)
     align_temperature: float = 0.1  # InfoNCE temperature on cosine similarities
-    bf16: bool = field(default_factory=bf16_is_fast)  # autocast where bf16 is native (pipeline.common.precision); fp32 weights
+    # autocast where bf16 is native (pipeline.common.precision); fp32 weights
+    bf16: bool = field(default_factory=bf16_is_fast)
 
     def __post_init__(self) -> None:
         if (
@@ -140,8 +141,11 @@ def caption_scores(texts: list[str], labels: list[ViewLabels]) -> dict[str, floa
         named += len(said)
         truth += len(lab.objects)
     n = max(len(texts), 1)
-    return {"destination_acc": 100 * where_ok / n, "object_recall": 100 * hit / max(truth, 1),
-            "object_precision": 100 * hit / max(named, 1)}  # fmt: skip
+    return {
+        "destination_acc": 100 * where_ok / n,
+        "object_recall": 100 * hit / max(truth, 1),
+        "object_precision": 100 * hit / max(named, 1),
+    }
 
 
 def pooled_view_latents(vlm, view_tokens: torch.Tensor) -> torch.Tensor:
@@ -165,8 +169,9 @@ def info_nce(a: torch.Tensor, b: torch.Tensor, positive: torch.Tensor, temperatu
     return (a2b + b2a) / 2
 
 
-def alignment_loss(vlm, view_tokens: torch.Tensor, labels: list[ViewLabels], rng: np.random.Generator,
-                   temperature: float) -> torch.Tensor:  # fmt: skip
+def alignment_loss(
+    vlm, view_tokens: torch.Tensor, labels: list[ViewLabels], rng: np.random.Generator, temperature: float
+) -> torch.Tensor:
     """One phrase per view, drawn from its facts; a view matches every phrase of the batch that it shows."""
     facts = [lab.facts() for lab in labels]
     phrases = [f[rng.integers(len(f))] for f in facts]
@@ -212,8 +217,9 @@ def describe(vlm, pixels: torch.Tensor, batch: int = 64) -> list[str]:
     return out
 
 
-def pretrain_tiny(cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | Path | None = None, base: str = "tiny-random",
-                  echo=print) -> dict:  # fmt: skip
+def pretrain_tiny(
+    cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | Path | None = None, base: str = "tiny-random", echo=print
+) -> dict:
     """Pre-train `base` on a separate demo world (`cfg.world_seed`); score captions of `eval_dir`'s
     `cfg.eval_split` views before and after; write the frozen result to `out_dir` (a backbone dir)."""
     import tempfile
@@ -231,8 +237,12 @@ def pretrain_tiny(cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | Path
         world = Path(tmp) / "world"
         generate_world(world, seed=cfg.world_seed, size=cfg.world_size)
         labeller = DemoLabeller(world)
-        labels = [lab for scan in labeller.data.scans() for vp in labeller.data.graph(scan).viewpoints
-                  for lab in labeller.view_labels(scan, vp)]  # fmt: skip
+        labels = [
+            lab
+            for scan in labeller.data.scans()
+            for vp in labeller.data.graph(scan).viewpoints
+            for lab in labeller.view_labels(scan, vp)
+        ]
         if cfg.max_views:
             labels = [
                 labels[i] for i in sorted(rng.choice(len(labels), size=min(cfg.max_views, len(labels)), replace=False))
@@ -246,8 +256,10 @@ def pretrain_tiny(cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | Path
         held = [held[i] for i in sorted(rng.choice(len(held), size=min(cfg.eval_views, len(held)), replace=False))]
         held_px = render_views(held_lab, held, vlm)
     t_data = time.perf_counter() - t0
-    echo(f"{len(labels)} views and {len(thoughts)} reasoning texts of the world of seed {cfg.world_seed}; "
-         f"{len(held)} held-out views; prepared in {t_data:.0f} s")  # fmt: skip
+    echo(
+        f"{len(labels)} views and {len(thoughts)} reasoning texts of the world of seed {cfg.world_seed}; "
+        f"{len(held)} held-out views; prepared in {t_data:.0f} s"
+    )
     before = {**caption_scores(describe(vlm, held_px), held), **fact_retrieval(vlm, held_px, held)} if held else None
 
     model = vlm.model
@@ -297,7 +309,7 @@ def pretrain_tiny(cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | Path
             "train_views": len(labels),
             "reasoning_texts": len(thoughts),
             "held_out": f"{len(held)} views of {eval_dir} {cfg.eval_split}",
-        },  # fmt: skip
+        },
         "first_loss": losses[0],
         "first_alignment_loss": align[0] if align else None,
         "final_alignment_loss": float(np.mean(align[-tail:])) if align else None,

@@ -122,6 +122,12 @@ def reason_step(
     if tokens.shape[0] != n:
         raise ValueError(f"{tokens.shape[0]} candidate views for {n} candidates")
     prompt = prompts.navigation_prompt(instruction, rel_headings_rad, n_query=vlm.num_query_tokens)
-    text = vlm.generate(prompt, tokens, num_beams=gen.num_beams, repetition_penalty=gen.repetition_penalty,
-                        max_new_tokens=gen.max_new_tokens, length_penalty=gen.length_penalty)  # fmt: skip
+    text = vlm.generate(
+        prompt,
+        tokens,
+        num_beams=gen.num_beams,
+        repetition_penalty=gen.repetition_penalty,
+        max_new_tokens=gen.max_new_tokens,
+        length_penalty=gen.length_penalty,
+    )
     return StepText(prompt, text, [prompts.wrap_degrees(math.degrees(h)) for h in rel_headings_rad])

@@ -67,11 +67,13 @@ _SENTENCES = (
     "Describe the scene in this view: what objects, rooms and doors are visible from here?",
 )
 _VERBS = ("walk", "go", "turn", "head", "move", "continue", "stop", "wait", "enter", "exit", "pass", "climb")
-_PLACES = (
-    "kitchen", "bedroom", "bathroom", "hallway", "living room", "dining room", "office", "staircase",
-    "stairs", "door", "doorway", "window", "table", "chair", "couch", "bed", "sink", "mirror", "rug", "lamp",
-    "plant", "painting", "shelf", "closet", "counter", "fridge", "oven", "island", "balcony", "porch",
-)  # fmt: skip
+# _PLACES in this order: the corpus, and so the tokenizers built from it, depend on it
+_ROOMS = ("kitchen", "bedroom", "bathroom", "hallway", "living room", "dining room", "office", "staircase")
+_FIXTURES = ("stairs", "door", "doorway", "window")
+_FURNITURE = ("table", "chair", "couch", "bed", "sink", "mirror", "rug", "lamp")
+_FURNISHINGS = ("plant", "painting", "shelf", "closet", "counter", "fridge", "oven", "island")
+_OUTSIDE = ("balcony", "porch")
+_PLACES = _ROOMS + _FIXTURES + _FURNITURE + _FURNISHINGS + _OUTSIDE
 _RELATIONS = ("to the left of", "to the right of", "in front of", "behind", "next to", "past", "towards", "into")
 
 
