@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 RUN     ?= runs/demo
 DEMO    ?= demo
 
-.PHONY: setup demo test test-all lint format bench clean
+.PHONY: setup demo test test-all lint format docs bench clean
 
 $(BIN)/navgpt2: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -30,6 +30,10 @@ lint: setup
 
 format: setup
 	$(BIN)/ruff format . && $(BIN)/ruff check --fix .
+
+# docs/training.md from the config dataclasses (a test fails while it is stale)
+docs: setup
+	$(BIN)/python -m tools.config_docs
 
 bench: setup
 	$(BIN)/python benchmarks/bench_policy.py

@@ -72,9 +72,15 @@ def bench_extract_command(data_dir: Path, split: str) -> dict:
     tmp = Path(tempfile.mkdtemp())
     try:
         s = run_extract(ExtractConfig(split=split, data_dir=data_dir, store=tmp / "s.zarr"))
-        return {"split": split, "views": s.new_views, "instructions": s.new_instructions, "seconds": s.seconds,
-                "views_per_s": s.new_views / s.seconds, "bytes": s.store_bytes,
-                "bytes_per_view": s.store_bytes / max(s.new_views, 1)}  # fmt: skip
+        return {
+            "split": split,
+            "views": s.new_views,
+            "instructions": s.new_instructions,
+            "seconds": s.seconds,
+            "views_per_s": s.new_views / s.seconds,
+            "bytes": s.store_bytes,
+            "bytes_per_view": s.store_bytes / max(s.new_views, 1),
+        }
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -102,13 +108,31 @@ def bench_cuda(n_views: int, batch: int) -> dict:
         T5Config,
     )
 
-    vision = InstructBlipVisionConfig(hidden_size=1408, intermediate_size=6144, num_hidden_layers=39,
-                                      num_attention_heads=16, image_size=224, patch_size=14)  # fmt: skip
+    vision = InstructBlipVisionConfig(
+        hidden_size=1408,
+        intermediate_size=6144,
+        num_hidden_layers=39,
+        num_attention_heads=16,
+        image_size=224,
+        patch_size=14,
+    )
     qformer = InstructBlipQFormerConfig(encoder_hidden_size=1408)
-    text = T5Config(d_model=2048, d_kv=64, d_ff=5120, num_layers=24, num_decoder_layers=1, num_heads=32,
-                    feed_forward_proj="gated-gelu", vocab_size=32128)  # fmt: skip
-    cfg = InstructBlipConfig(vision_config=vision.to_dict(), qformer_config=qformer.to_dict(),
-                             text_config=text.to_dict(), num_query_tokens=32)  # fmt: skip
+    text = T5Config(
+        d_model=2048,
+        d_kv=64,
+        d_ff=5120,
+        num_layers=24,
+        num_decoder_layers=1,
+        num_heads=32,
+        feed_forward_proj="gated-gelu",
+        vocab_size=32128,
+    )
+    cfg = InstructBlipConfig(
+        vision_config=vision.to_dict(),
+        qformer_config=qformer.to_dict(),
+        text_config=text.to_dict(),
+        num_query_tokens=32,
+    )
     torch.set_default_dtype(torch.bfloat16)
     with torch.device("cuda"):
         model = InstructBlipForConditionalGeneration(cfg).eval()
@@ -121,9 +145,13 @@ def bench_cuda(n_views: int, batch: int) -> dict:
     @torch.inference_mode()
     def step() -> None:
         img = model.vision_model(pixel_values=px).last_hidden_state
-        q = model.qformer(input_ids=q_ids, attention_mask=torch.ones(batch, 48, device="cuda", dtype=torch.long),
-                          query_embeds=model.query_tokens.expand(batch, -1, -1), encoder_hidden_states=img,
-                          encoder_attention_mask=torch.ones(img.shape[:2], device="cuda", dtype=torch.long))  # fmt: skip
+        q = model.qformer(
+            input_ids=q_ids,
+            attention_mask=torch.ones(batch, 48, device="cuda", dtype=torch.long),
+            query_embeds=model.query_tokens.expand(batch, -1, -1),
+            encoder_hidden_states=img,
+            encoder_attention_mask=torch.ones(img.shape[:2], device="cuda", dtype=torch.long),
+        )
         tokens = model.language_projection(q.last_hidden_state[:, :32])
         enc(inputs_embeds=torch.cat([pre, tokens], 1)).last_hidden_state.float().sum().item()
 
@@ -137,9 +165,13 @@ def bench_cuda(n_views: int, batch: int) -> dict:
     dt = time.perf_counter() - t0
     vps = steps * batch / dt
     flops = view_flops("flant5-xl")["total"]
-    return {"device": torch.cuda.get_device_name(), "views": steps * batch, "views_per_s": vps,
-            "achieved_tflops": vps * flops / 1e12,
-            "all_r2r_views_minutes": R2R_DISTINCT_VIEWS / vps / 60}  # fmt: skip
+    return {
+        "device": torch.cuda.get_device_name(),
+        "views": steps * batch,
+        "views_per_s": vps,
+        "achieved_tflops": vps * flops / 1e12,
+        "all_r2r_views_minutes": R2R_DISTINCT_VIEWS / vps / 60,
+    }
 
 
 def main() -> None:
@@ -162,26 +194,36 @@ def main() -> None:
     for preset, row in result["analytic"].items():
         g = row["gflops_per_view"]
         gpu = ", ".join(f"{k}: {v:.1f} min" for k, v in row["implied_gpu_minutes"].items())
-        print(f"{preset:11s} {g['vit']:.0f} (ViT) + {g['qformer']:.0f} (Q-former) + {g['llm']:.0f} (LLM) = "
-              f"{g['total']:.0f} GFLOPs/view; {R2R_DISTINCT_VIEWS} views = {row['pflops_all_r2r_views']:.1f} PFLOPs "
-              f"-> {gpu} at {MFU:.0%} MFU")  # fmt: skip
+        print(
+            f"{preset:11s} {g['vit']:.0f} (ViT) + {g['qformer']:.0f} (Q-former) + {g['llm']:.0f} (LLM) = "
+            f"{g['total']:.0f} GFLOPs/view; {R2R_DISTINCT_VIEWS} views = {row['pflops_all_r2r_views']:.1f} PFLOPs "
+            f"-> {gpu} at {MFU:.0%} MFU"
+        )
     if "tiny_cpu" in result:
         t = result["tiny_cpu"]
         for name in ("fp32", "bf16"):
             r = t[name]
-            print(f"tiny {name}: {r['views_per_s']:.0f} views/s ({r['views_per_s_model_only']:.0f} model only), "
-                  f"{r['instructions_per_s']:.0f} instructions/s")  # fmt: skip
-        print(f"bf16/fp32: views x{t['bf16']['views_per_s'] / t['fp32']['views_per_s']:.2f}, "
-              f"instructions x{t['bf16']['instructions_per_s'] / t['fp32']['instructions_per_s']:.2f}")  # fmt: skip
+            print(
+                f"tiny {name}: {r['views_per_s']:.0f} views/s ({r['views_per_s_model_only']:.0f} model only), "
+                f"{r['instructions_per_s']:.0f} instructions/s"
+            )
+        print(
+            f"bf16/fp32: views x{t['bf16']['views_per_s'] / t['fp32']['views_per_s']:.2f}, "
+            f"instructions x{t['bf16']['instructions_per_s'] / t['fp32']['instructions_per_s']:.2f}"
+        )
     if "extract_command" in result:
         e = result["extract_command"]
-        print(f"navgpt2 extract {e['split']}: {e['views']} views + {e['instructions']} instructions in "
-              f"{e['seconds']:.1f} s ({e['views_per_s']:.0f} views/s end to end), {e['bytes'] / 1e6:.1f} MB, "
-              f"{e['bytes_per_view']:.0f} B/view on disk")  # fmt: skip
+        print(
+            f"navgpt2 extract {e['split']}: {e['views']} views + {e['instructions']} instructions in "
+            f"{e['seconds']:.1f} s ({e['views_per_s']:.0f} views/s end to end), {e['bytes'] / 1e6:.1f} MB, "
+            f"{e['bytes_per_view']:.0f} B/view on disk"
+        )
     if "cuda_flant5_xl_width" in result:
         c = result["cuda_flant5_xl_width"]
-        print(f"{c['device']}: {c['views_per_s']:.1f} views/s at FlanT5-XL width, {c['achieved_tflops']:.0f} TFLOP/s "
-              f"achieved; all R2R views in {c['all_r2r_views_minutes']:.1f} min")  # fmt: skip
+        print(
+            f"{c['device']}: {c['views_per_s']:.1f} views/s at FlanT5-XL width, {c['achieved_tflops']:.0f} TFLOP/s "
+            f"achieved; all R2R views in {c['all_r2r_views_minutes']:.1f} min"
+        )
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
 

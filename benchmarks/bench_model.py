@@ -32,7 +32,8 @@ import torch
 import torch.nn.functional as F
 
 from policy.batch import GraphBatch, InstructionBatch, PanoramaBatch
-from policy.model import GASAPolicy, PolicyConfig, count_parameters, policy_flops
+from policy.config import PolicyConfig
+from policy.model import GASAPolicy, count_parameters, policy_flops
 
 B, C, L, N, D_LLM = 8, 4, 60, 20, 2048
 OFFICIAL_MS = {"fp32": 501.0, "bf16": 373.0}  # issue 5: official policy, same shapes, this machine
@@ -125,8 +126,9 @@ def bench_config(attention: str, dtype: str, repeats: int, steps: int) -> dict[s
     def batched_loss() -> torch.Tensor:
         cand = model.encode_panorama(pano_s)
         nodes = torch.cat([cand.new_zeros(cand.shape[0], 1, cand.shape[-1]), cand, g_s["old_nodes"].to(cand.dtype)], 1)
-        graph = GraphBatch(nodes, g_s["step_ids"], g_s["pos_features"], g_s["node_mask"], g_s["action_mask"],
-                           g_s["distances_m"])  # fmt: skip
+        graph = GraphBatch(
+            nodes, g_s["step_ids"], g_s["pos_features"], g_s["node_mask"], g_s["action_mask"], g_s["distances_m"]
+        )
         logits = model.score_nodes(graph, model.encode_instruction(instr))
         return F.cross_entropy(logits, g_s["target"], reduction="sum") / B
 
@@ -195,9 +197,12 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=6, help="decisions per episode (R2R averages ~6)")
     parser.add_argument("--attention", nargs="+", default=["math"], choices=["math", "sdpa"])
     parser.add_argument(
-        "--dtypes", nargs="+", default=None, choices=["fp32", "bf16"],
+        "--dtypes",
+        nargs="+",
+        default=None,
+        choices=["fp32", "bf16"],
         help="default: fp32, and bf16 where it is native (pipeline.common.precision; emulated bf16 is ~100x slower)",
-    )  # fmt: skip
+    )
     parser.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     args = parser.parse_args()
     results = run(args.attention, args.repeats, args.steps, args.dtypes)
@@ -218,9 +223,11 @@ def run(attentions: list[str], repeats: int, steps: int, dtypes: list[str] | Non
     peaks = {d: gemm_gflops(torch.float32 if d == "fp32" else torch.bfloat16) for d in dict.fromkeys(["fp32", *dtypes])}
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
     print(f"parameters (default config, d_llm {D_LLM}): {count_parameters(GASAPolicy(cfg, D_LLM)):,}")
-    bf16_peak = f"bf16 {peaks['bf16']:.0f} GFLOP/s (x{peaks['bf16'] / peaks['fp32']:.1f})" if "bf16" in peaks else (
-        "bf16 not measured (not native on this CPU)"
-    )  # fmt: skip
+    bf16_peak = (
+        f"bf16 {peaks['bf16']:.0f} GFLOP/s (x{peaks['bf16'] / peaks['fp32']:.1f})"
+        if "bf16" in peaks
+        else ("bf16 not measured (not native on this CPU)")
+    )
     print(f"GEMM 2048^3 peak: fp32 {peaks['fp32']:.0f} GFLOP/s, {bf16_peak}")
     print(
         f"forward GFLOPs: instruction {flops.instruction / 1e9:.2f} (once per episode), panorama "

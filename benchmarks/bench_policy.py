@@ -28,16 +28,16 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def main() -> None:
-    from pipeline.r2r.datadir import DataDir
     from pipeline.common.memory import HeapTrimmer
     from pipeline.common.precision import bf16_is_fast
+    from pipeline.r2r.datadir import DataDir
     from pipeline.store.latents import LatentStore
     from pipeline.store.synthetic import write_random_store
+    from policy.config import PolicyConfig, TrainConfig
     from policy.env import NavEnv
+    from policy.model import GASAPolicy
     from policy.predict import predict
-    from policy.model import GASAPolicy, PolicyConfig
     from policy.train import apply_gradients, batch_at, iteration_backward
-    from policy.config import TrainConfig
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data-dir", type=Path, default=REPO.parent / "shared" / "data" / "R2R")
@@ -86,8 +86,13 @@ def main() -> None:
     model = GASAPolicy(pc, latents.d_model).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     train_eps = data.episodes("train")
-    results: dict[str, object] = {"store": str(store), "width": latents.d_model, "batch": args.batch,
-                                  "bf16": cfg.bf16, "threads": torch.get_num_threads()}  # fmt: skip
+    results: dict[str, object] = {
+        "store": str(store),
+        "width": latents.d_model,
+        "batch": args.batch,
+        "bf16": cfg.bf16,
+        "threads": torch.get_num_threads(),
+    }
     times, episodes = [], 0
     trim = HeapTrimmer()
     slots = {} if args.loss_slots is None else {"max_slots": args.loss_slots}

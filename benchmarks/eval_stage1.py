@@ -19,8 +19,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 def main() -> None:
     from pipeline.r2r.datadir import DataDir
-    from pipeline.store.units import make_source
     from pipeline.r2r.navgpt_instruct import read_stage1_records
+    from pipeline.store.units import make_source
     from pipeline.tuning.stage1 import (
         VAL_FILES,
         ViewFeatures,
@@ -50,11 +50,21 @@ def main() -> None:
     for name in args.backbone:
         t = time.perf_counter()
         vlm = FrozenVLM.load(resolve_backbone(name), name=name)
-        texts = generate(vlm, val, ViewFeatures(vlm, make_source("demo", args.data_dir)), args.beams,
-                         args.max_new_tokens, args.repetition_penalty)  # fmt: skip
+        texts = generate(
+            vlm,
+            val,
+            ViewFeatures(vlm, make_source("demo", args.data_dir)),
+            args.beams,
+            args.max_new_tokens,
+            args.repetition_penalty,
+        )
         g = grounding_scores(args.data_dir, val, texts, targets)
-        results[name] = {"bleu4": bleu4(texts, [r.thought for r in val]), "grounding": g, "example": texts[0],
-                         "seconds": round(time.perf_counter() - t, 1)}  # fmt: skip
+        results[name] = {
+            "bleu4": bleu4(texts, [r.thought for r in val]),
+            "grounding": g,
+            "example": texts[0],
+            "seconds": round(time.perf_counter() - t, 1),
+        }
         gs = f"grounding {g['decision']:.1f}% decision / {g['anywhere']:.1f}% anywhere" if g else "no grounding labels"
         print(f"{name}: {len(val)} records, BLEU-4 {results[name]['bleu4']:.2f}, {gs} ({results[name]['seconds']} s)")
         print(f"  e.g. {texts[0][:300]}")

@@ -35,8 +35,8 @@ def episode_ends(log, n_episodes: int) -> tuple[np.ndarray, np.ndarray]:
 def decisions_report(checkpoint: Path, store_path: Path, data_dir: Path, split: str, batch: int, limit: int) -> dict:
     import torch
 
-    from policy.predict import open_checkpoint
     from pipeline.r2r.metrics import SUCCESS_M
+    from policy.predict import open_checkpoint
     from policy.rollout import rollout
 
     model, meta, _, episodes, env = open_checkpoint(checkpoint, store_path, data_dir, split, limit=limit)
@@ -53,12 +53,17 @@ def decisions_report(checkpoint: Path, store_path: Path, data_dir: Path, split: 
             hops.append([(len(t["trajectory"]) - 1) / max(n, 1) for t, n in zip(res.trajectories(), d, strict=True)])
             goal_m.append([st.graph.distance(st.viewpoint, st.episode.goal) for st in res.states])
     dec, stop, hops, goal_m = map(np.concatenate, (dec, stop, hops, goal_m))
-    return {"checkpoint": str(checkpoint), "split": split, "episodes": len(dec),
-            "decisions_per_episode": round(float(dec.mean()), 2), "stopped_pct": round(100 * float(stop.mean()), 1),
-            "hit_max_steps_pct": round(100 * float((dec >= meta.train.max_steps).mean()), 1),
-            "hops_per_decision": round(float(hops.mean()), 3),
-            "ends_on_goal_pct": round(100 * float((goal_m == 0).mean()), 1),
-            "ends_within_3m_pct": round(100 * float((goal_m < SUCCESS_M).mean()), 1)}  # fmt: skip
+    return {
+        "checkpoint": str(checkpoint),
+        "split": split,
+        "episodes": len(dec),
+        "decisions_per_episode": round(float(dec.mean()), 2),
+        "stopped_pct": round(100 * float(stop.mean()), 1),
+        "hit_max_steps_pct": round(100 * float((dec >= meta.train.max_steps).mean()), 1),
+        "hops_per_decision": round(float(hops.mean()), 3),
+        "ends_on_goal_pct": round(100 * float((goal_m == 0).mean()), 1),
+        "ends_within_3m_pct": round(100 * float((goal_m < SUCCESS_M).mean()), 1),
+    }
 
 
 if __name__ == "__main__":

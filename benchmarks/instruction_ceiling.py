@@ -54,8 +54,8 @@ SUCCESS_M = 3.0  # R2R's success radius
 
 def load_world(data_dir: Path) -> tuple[dict, dict]:
     """The demo houses behind a data dir (regenerated from world/stats.json, bit-exact), by scan, and its stats."""
-    from pipeline.demo.world import SIZES, make_houses, read_stats
     from pipeline.common.errors import InputError
+    from pipeline.demo.world import SIZES, make_houses, read_stats
 
     stats = read_stats(data_dir)
     if stats is None:
@@ -86,7 +86,9 @@ def episode_ceilings(house, path: list[int], heading: float) -> dict[str, float]
                 if prior:
                     hits[name + "_prior"].append(ok)
     return {k: float(np.mean(v)) if v else 0.0 for k, v in hits.items()} | {
-        "consistent_vision": len(hits["vision"]), "consistent_blind": len(hits["blind"])}  # fmt: skip
+        "consistent_vision": len(hits["vision"]),
+        "consistent_blind": len(hits["blind"]),
+    }
 
 
 def departures(house, path: list[int], traj: list[int], heading: float) -> tuple[str, int, str]:
@@ -110,8 +112,8 @@ def departures(house, path: list[int], traj: list[int], heading: float) -> tuple
 def first_decision(labeller, ep) -> tuple[bool, float, float]:
     """(is the turn word unique at the start, label reader's expected accuracy among the candidates sharing it,
     chance there) of one episode (`pipeline.r2r.annotations.Episode`); the last two are nan when it is unique."""
-    from pipeline.r2r.candidates import viewpoint_candidates
     from pipeline.demo.language import turn_word, wrap
+    from pipeline.r2r.candidates import viewpoint_candidates
 
     start, nxt = ep.path[0], ep.path[1]
     cands = viewpoint_candidates(labeller.data.graph(ep.scan), start)
@@ -154,8 +156,11 @@ def departure_report(source: Path, preds, records: list[dict], houses: dict, ind
             idx = index[r["scan"]]
             traj = [idx[x[0]] for x in pr["trajectory"]]
         except (KeyError, TypeError, ValueError, IndexError) as e:
-            raise InputError(source, f"expected an instr_id of this split and a trajectory of its house's "
-                                     f"viewpoints, got {e!r}", record=f"prediction {k}") from None  # fmt: skip
+            raise InputError(
+                source,
+                f"expected an instr_id of this split and a trajectory of its house's viewpoints, got {e!r}",
+                record=f"prediction {k}",
+            ) from None
         traj = [v for i, v in enumerate(traj) if i == 0 or v != traj[i - 1]]  # turns in place repeat a node
         o, step, what = departures(houses[r["scan"]], [idx[v] for v in r["path"]], traj, r["heading"])
         outcome[o] += 1
@@ -167,13 +172,17 @@ def departure_report(source: Path, preds, records: list[dict], houses: dict, ind
     def pct(c: Counter) -> dict:
         return {key: round(100 * v / max(n, 1), 1) for key, v in c.most_common()}
 
-    return {"episodes": n, "outcomes_pct": pct(outcome), "departed_before_pct": pct(nxt),
-            "departed_at_decision_pct": dict(sorted(pct(at).items()))}  # fmt: skip
+    return {
+        "episodes": n,
+        "outcomes_pct": pct(outcome),
+        "departed_before_pct": pct(nxt),
+        "departed_at_decision_pct": dict(sorted(pct(at).items())),
+    }
 
 
 def main() -> None:
-    from pipeline.demo.captions import DemoLabeller
     from pipeline.common.errors import InputError
+    from pipeline.demo.captions import DemoLabeller
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data-dir", type=Path, default=REPO / "demo")
@@ -204,13 +213,17 @@ def main() -> None:
         out[key] = round(scale * float(np.mean([c[key] for c in per_path])), 1)
     labeller = DemoLabeller(args.data_dir)
     kept = {r["path_id"] for r in records}
-    firsts = np.array([first_decision(labeller, ep) for ep in labeller.data.episodes(args.split)
-                       if int(ep.path_id) in kept], dtype=np.float64)  # fmt: skip
+    firsts = np.array(
+        [first_decision(labeller, ep) for ep in labeller.data.episodes(args.split) if int(ep.path_id) in kept],
+        dtype=np.float64,
+    )
     if len(firsts):
         ambiguous = firsts[firsts[:, 0] == 0]
-        out |= {"first_turn_word_unique_pct": round(100 * float(firsts[:, 0].mean()), 1),
-                "first_label_reader_pct": round(100 * float(np.mean(ambiguous[:, 1])), 1) if len(ambiguous) else None,
-                "first_label_chance_pct": round(100 * float(np.mean(ambiguous[:, 2])), 1) if len(ambiguous) else None}  # fmt: skip
+        out |= {
+            "first_turn_word_unique_pct": round(100 * float(firsts[:, 0].mean()), 1),
+            "first_label_reader_pct": round(100 * float(np.mean(ambiguous[:, 1])), 1) if len(ambiguous) else None,
+            "first_label_chance_pct": round(100 * float(np.mean(ambiguous[:, 2])), 1) if len(ambiguous) else None,
+        }
     if args.predictions:
         try:
             out |= departure_report(args.predictions, preds, records, houses, index)

@@ -73,9 +73,9 @@ def next_node_hit(views: np.ndarray, text: np.ndarray, step: int, mean_steps: fl
 
 
 def grounding(store_path: Path, data_dir: Path, split: str, backbone: str, limit: int, phrase_window: int = 1) -> dict:
-    from pipeline.r2r.candidates import viewpoint_candidates
-    from pipeline.demo.captions import DemoLabeller
     from pipeline.common.errors import InputError
+    from pipeline.demo.captions import DemoLabeller
+    from pipeline.r2r.candidates import viewpoint_candidates
     from pipeline.store.latents import LatentStore
     from pipeline.vlm.backbone import FrozenVLM
     from pipeline.vlm.presets import resolve_backbone
@@ -93,8 +93,11 @@ def grounding(store_path: Path, data_dir: Path, split: str, backbone: str, limit
     for ep, tids in zip(episodes, ids, strict=True):
         tokens = store.instruction_latents(ep.instr_id)
         if len(tids) != len(tokens):
-            raise InputError(store_path, f"{ep.instr_id}: {len(tokens)} latent tokens, the {backbone} tokenizer gives "
-                                         f"{len(tids)} (a store of another tokenizer?)")  # fmt: skip
+            raise InputError(
+                store_path,
+                f"{ep.instr_id}: {len(tokens)} latent tokens, the {backbone} tokenizer gives "
+                f"{len(tids)} (a store of another tokenizer?)",
+            )
         words = token_words(vlm.tokenizer.convert_ids_to_tokens(tids))
         text = unit_rows(phrase_means(tokens, phrase_window))
         graph = labeller.data.graph(ep.scan)
@@ -108,10 +111,17 @@ def grounding(store_path: Path, data_dir: Path, split: str, backbone: str, limit
             target = {w for phrase in labeller.target_words(ep.scan, a, b) for w in phrase.split() if w != "room"}
             hit, share = step_scores(view, tokens, words, target)
             hits, chance, n = hits + hit, chance + share, n + 1
-    return {"store": str(store_path), "split": split, "steps": n, "grounded_top1": 100 * hits / max(n, 1),
-            "chance": 100 * chance / max(n, 1), "next_node_top1": 100 * next_hits / max(n, 1),
-            "next_node_chance": 100 * next_chance / max(n, 1), "mean_train_steps": round(mean_steps, 2),
-            "phrase_window": phrase_window}  # fmt: skip
+    return {
+        "store": str(store_path),
+        "split": split,
+        "steps": n,
+        "grounded_top1": 100 * hits / max(n, 1),
+        "chance": 100 * chance / max(n, 1),
+        "next_node_top1": 100 * next_hits / max(n, 1),
+        "next_node_chance": 100 * next_chance / max(n, 1),
+        "mean_train_steps": round(mean_steps, 2),
+        "phrase_window": phrase_window,
+    }
 
 
 def main() -> None:

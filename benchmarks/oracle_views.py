@@ -91,9 +91,9 @@ def write_oracle_store(store: Path, data_dir: Path, out: Path, tmp: Path, seed: 
     `out`; returns the number of facts and words embedded. Raises InputError on bad input."""
     import zarr
 
-    from pipeline.r2r.datadir import DataDir
-    from pipeline.demo.captions import DemoLabeller
     from pipeline.common.errors import InputError
+    from pipeline.demo.captions import DemoLabeller
+    from pipeline.r2r.datadir import DataDir
     from pipeline.store.latents import MANIFEST_FILE, LatentStore
 
     if out.exists():
@@ -132,8 +132,14 @@ def write_oracle_store(store: Path, data_dir: Path, out: Path, tmp: Path, seed: 
         group["instructions/done"].resize((-(-int(offsets[-1]) // arr.chunks[0]),))
         group["instructions/done"][:] = 1
     manifest = dict(src.manifest)
-    manifest["backbone"] = {**manifest["backbone"], "name": "oracle", "oracle_seed": seed, "oracle_text": text,
-                            "d_model": d, "source": str(store)}  # fmt: skip
+    manifest["backbone"] = {
+        **manifest["backbone"],
+        "name": "oracle",
+        "oracle_seed": seed,
+        "oracle_text": text,
+        "d_model": d,
+        "source": str(store),
+    }
     group.attrs["manifest"] = manifest
     zarr.consolidate_metadata(tmp)
     (tmp / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2))

@@ -27,11 +27,12 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from pipeline.common.config import to_dict
 from pipeline.common.errors import InputError
 from pipeline.common.jsonio import atomic_write_bytes
 from pipeline.store.latents import LatentStore
+from policy.config import TrainConfig, saved_train_config
 from policy.model import GASAPolicy
-from policy.config import TrainConfig
 
 FORMAT = "navgpt2-policy/1"
 LAST, BEST, OPT, CONFIG = "last.safetensors", "best.safetensors", "last.opt.pt", "config.json"
@@ -48,8 +49,13 @@ class CheckpointMeta:
 def _metadata(cfg: TrainConfig, store: LatentStore, iteration: int) -> dict[str, str]:
     """One metadata key holding sorted JSON: safetensors writes several keys in a random order, which would make
     equal checkpoints differ in bytes."""
-    meta = {"format": FORMAT, "train_config": cfg.to_dict(), "store_identity": store.identity,
-            "d_model": store.d_model, "iteration": iteration}  # fmt: skip
+    meta = {
+        "format": FORMAT,
+        "train_config": to_dict(cfg),
+        "store_identity": store.identity,
+        "d_model": store.d_model,
+        "iteration": iteration,
+    }
     return {"navgpt2": json.dumps(meta, sort_keys=True)}
 
 
@@ -58,18 +64,30 @@ def save_weights(path: Path, model: GASAPolicy, cfg: TrainConfig, store: LatentS
     atomic_write_bytes(path, st_save(tensors, metadata=_metadata(cfg, store, iteration)))
 
 
-def save_checkpoint(run_dir: Path, model: GASAPolicy, opt: torch.optim.Optimizer, cfg: TrainConfig,
-                    store: LatentStore, iteration: int, loop_state: dict[str, Any]) -> None:  # fmt: skip
+def save_checkpoint(
+    run_dir: Path,
+    model: GASAPolicy,
+    opt: torch.optim.Optimizer,
+    cfg: TrainConfig,
+    store: LatentStore,
+    iteration: int,
+    loop_state: dict[str, Any],
+) -> None:
     """last.safetensors, then last.opt.pt (weights, optimizer, RNG, `loop_state`): the training state is
     complete in the second file alone, so resume never depends on the two writes both having happened."""
     save_weights(run_dir / LAST, model, cfg, store, iteration)
     buf = io.BytesIO()
     model_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     torch.save(
-        {"iteration": iteration, "model": model_state, "optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state(),
-         "loop": loop_state},
+        {
+            "iteration": iteration,
+            "model": model_state,
+            "optimizer": opt.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "loop": loop_state,
+        },
         buf,
-    )  # fmt: skip
+    )
     atomic_write_bytes(run_dir / OPT, buf.getvalue())
 
 
@@ -78,9 +96,14 @@ def write_config(run_dir: Path, cfg: TrainConfig, store: LatentStore) -> None:
 
     atomic_write_json(
         run_dir / CONFIG,
-        {"format": FORMAT, "train": cfg.to_dict(), "store": str(store.path), "store_identity": store.identity,
-         "d_model": store.d_model},
-    )  # fmt: skip
+        {
+            "format": FORMAT,
+            "train": to_dict(cfg),
+            "store": str(store.path),
+            "store_identity": store.identity,
+            "d_model": store.d_model,
+        },
+    )
 
 
 def read_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], CheckpointMeta]:
@@ -98,7 +121,7 @@ def read_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], CheckpointM
     if meta.get("format") != FORMAT:
         raise InputError(path, f"expected a {FORMAT} checkpoint, got {meta.get('format')!r}", field="format")
     try:
-        cfg = TrainConfig.from_dict(meta["train_config"], str(path))
+        cfg = saved_train_config(meta["train_config"], path)
         info = CheckpointMeta(cfg, meta["store_identity"], int(meta["d_model"]), int(meta["iteration"]))
     except (KeyError, ValueError) as e:
         raise InputError(path, f"checkpoint metadata is incomplete ({e})", field="__metadata__") from None
@@ -144,8 +167,11 @@ def load_training_state(run_dir: Path) -> dict[str, Any]:
         raise InputError(path, "no optimizer state to resume from; start without resume") from None
     except Exception as e:  # UnpicklingError (a non-allowlisted object), RuntimeError / EOFError (truncated zip)
         first = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        raise InputError(path, f"not a navgpt2 training state ({type(e).__name__}: {first[:200]}); "
-                         "delete it and the run's last.safetensors to start over") from None  # fmt: skip
+        raise InputError(
+            path,
+            f"not a navgpt2 training state ({type(e).__name__}: {first[:200]}); "
+            "delete it and the run's last.safetensors to start over",
+        ) from None
     missing = [k for k in TRAINING_STATE_KEYS if not isinstance(state, dict) or k not in state]
     if missing:
         raise InputError(path, f"training state is missing {', '.join(missing)}")

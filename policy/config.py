@@ -1,28 +1,97 @@
-"""`TrainConfig`: every knob of BC + DAgger training, frozen, validated, saved as JSON into every run.
+"""`PolicyConfig` and `TrainConfig`: the graph policy's architecture and every knob of BC + DAgger training.
 
-Defaults are the official NavGPT-2 / DUET R2R values (`manifests/train_official.json`); the demo preset
-(`manifests/train_demo.json`) trades them for a run of a few minutes on 2 CPU cores.
+Defaults are the official NavGPT-2 / DUET R2R values (`manifests/train_official.json` is an empty diff); the
+presets in `manifests/train_*.json` are diffs over them (`pipeline.common.config`). docs/training.md lists
+every field from the comments below (`tools/config_docs.py`).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipeline.common.config import build, load
 from pipeline.common.errors import InputError, check_bool, check_int, check_number
-from pipeline.common.jsonio import read_json
 from pipeline.common.precision import bf16_is_fast
-from policy.env import EXPERT_COSTS
-from policy.model import PolicyConfig
 
 MODES = ("bc+dagger", "bc")
 LR_SCHEDULES = ("constant", "cosine")
 DAGGER_FEEDBACKS = ("sample", "expl_sample")
-WHERE = "train config"  # what an InputError names; `from_json` re-names it after the preset file
+ABLATIONS = ("full", "no-policy")
+ATTENTION_KERNELS = ("math", "sdpa")
+WHERE = "train config"  # what an InputError names; `pipeline.common.config.load` names the file or --set
+POLICY = "policy config"
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    hidden: int = 768  # policy width H (BERT-base, as DUET / NavGPT-2)
+    heads: int = 12  # attention heads; must divide hidden
+    pano_layers: int = 2  # pre-LN transformer layers over the current candidates (num_pano_layers)
+    graph_layers: int = 4  # cross-modal GASA layers (num_x_layers)
+    ffn: int = 3072  # feed-forward width (intermediate_size)
+    dropout: float = 0.1  # hidden and attention-probability dropout (hidden_dropout_prob)
+    feat_dropout: float = 0.4  # dropout on the view latents in training (DUET `--feat_dropout 0.4`, `drop_env`)
+    step_table: int = 100  # rows of the node step embedding (NavGPT-2 nn.Embedding(100, H))
+    n_query: int = 32  # latent tokens per view (Q-former queries), merged by a learned 1x1 Conv1d
+    ablation: str = "full"  # "full" | "no-policy": Table 5 "w/o policy model" (NavGPT-2 single_action_head)
+    dynamic_fusion: bool = False  # DUET local branch + learned global/local fusion (the official XL log used it)
+    attention: str = "math"  # attention kernel: "math" (explicit softmax) | "sdpa"
+    match_bins: int = 0  # > 0: add `policy.match` features with this many instruction bins (0 = paper)
+    match_only: bool = False  # the views enter through the match features alone (no learned view-latent embedding)
+    match_window: int = 1  # > 1: match views to means of this many instruction tokens (`phrase_means`)
+
+    def __post_init__(self) -> None:
+        for name in ("hidden", "heads", "graph_layers", "ffn", "step_table", "n_query", "match_window"):
+            check_int(getattr(self, name), POLICY, name, 1)
+        for name in ("pano_layers", "match_bins"):
+            check_int(getattr(self, name), POLICY, name, 0)
+        if self.hidden % self.heads:
+            raise InputError(POLICY, f"hidden={self.hidden} is not a multiple of heads={self.heads}", field="heads")
+        for name in ("dropout", "feat_dropout"):
+            check_number(getattr(self, name), POLICY, name, "a probability in [0, 1)", 0.0, 1.0, high_open=True)
+        for name, allowed in (("ablation", ABLATIONS), ("attention", ATTENTION_KERNELS)):
+            if getattr(self, name) not in allowed:
+                raise InputError(
+                    POLICY, f"expected one of {', '.join(allowed)}, got {getattr(self, name)!r}", field=name
+                )
+        for name in ("match_only", "dynamic_fusion"):
+            check_bool(getattr(self, name), POLICY, name)
+        if self.match_only and not self.match_bins:
+            raise InputError(POLICY, "match_only=true needs match_bins > 0 (the features it keeps)", field="match_only")
+        if self.match_window > 1 and not self.match_bins:
+            raise InputError(POLICY, f"match_window={self.match_window} needs match_bins > 0", field="match_window")
+        if self.dynamic_fusion and self.ablation == "no-policy":
+            raise InputError(
+                POLICY,
+                "dynamic_fusion=true needs ablation 'full' (the local branch cross-attends)",
+                field="dynamic_fusion",
+            )
+
+    @property
+    def cross_attention(self) -> bool:
+        """False for "no-policy": NavGPT-2 sets global_cross_attn=False with single_action_head."""
+        return self.ablation == "full"
+
+    @property
+    def n_graph_layers(self) -> int:
+        """ "no-policy" runs one GASA + FFN layer (NavGPT-2 single_action_head sets num_x_layers=1)."""
+        return self.graph_layers if self.cross_attention else 1
+
+    @property
+    def n_pano_layers(self) -> int:
+        """ "no-policy" has no panorama transformer (single_action_head sets num_pano_layers=0)."""
+        return self.pano_layers if self.cross_attention else 0
+
+    @property
+    def n_instruction_layers(self) -> int:
+        """Cross-attention layers fed by `InstructionMemory`: the global layers, then the local ones."""
+        if not self.cross_attention:
+            return 0
+        return self.n_graph_layers * (2 if self.dynamic_fusion else 1)
 
 
 @dataclass(frozen=True)
@@ -34,24 +103,13 @@ class TrainConfig:
     # `lr_final` at the last iteration, one run in place of a chain of `init_from` runs at falling learning rates
     # (each of which restarts AdamW's moments); see `lr_at`
     lr_schedule: str = "constant"
-    lr_decay_start: int = 0
-    lr_final: float = 0.0
+    lr_decay_start: int = 0  # cosine: the last iteration at `lr` before the decay
+    lr_final: float = 0.0  # cosine: the learning rate of the last iteration
     weight_decay: float = 0.01  # AdamW weight decay (official: 0.01)
     grad_clip: float = 40.0  # max global grad norm (official: 40)
     bc_weight: float = 0.2  # lambda in lambda * L_BC + L_DAgger (official ml_weight 0.2)
     mode: str = "bc+dagger"  # "bc+dagger" | "bc" (teacher forcing only, for the ablation)
     bc_warmup: int = 0  # first iterations trained with BC only before `mode` applies (0 = official: none)
-    # proxy-task pre-training before everything else (0 = official: none): single-step action prediction along
-    # the expert path (DUET's SAP = teacher-forced BC) with every location/position feature zeroed, so the only
-    # way to the expert's node is to match the instruction to the views; see README "Proxy-task pre-training"
-    sap_warmup: int = 0
-    # after it: the probability that an episode's loss pass sees no location features (0 = official: never), so the
-    # policy keeps the view grounding the warm-up taught instead of trading it for the location features
-    geometry_dropout: float = 0.0
-    # evaluate (and pick best.safetensors, and default `navgpt2 evaluate`) with the geometry ensemble: each greedy
-    # decision acts on the mean log-probability of the policy with and without its location features
-    # (`policy.rollout.rollout`); for a policy trained with geometry_dropout, which can act either way
-    geometry_ensemble: bool = False
     official_loss: bool = False  # True: the loss is only L_DAgger, as the official code (assigns, not adds)
     # DAgger rollout (DUET `--expl_sample`): "sample" = sample from the policy, stop at the goal (official
     # default); "expl_sample" = greedy, a uniformly random action with probability 1 - expl_max_ratio, and the
@@ -62,11 +120,6 @@ class TrainConfig:
     # with this probability and the policy's otherwise (0 = official: the policy's always), so its states stay
     # nearer the path; the labels are the expert's at every decision either way
     expert_mix: float = 0.0
-    # the DAgger labels' cost d(cur, v) + d(v, goal): "full" = DUET, both terms on the full graph;
-    # "walked" = d(cur, v) on the partial graph, what the agent walks to reach v (our deviation, see
-    # `policy.env.expert_action`); identical labels on the ground-truth path, so it changes only DAgger's
-    # (measured on the demo: 3-4% of them, and no gain; docs/experiments.md, the "walked" expert)
-    expert_cost: str = "full"
     max_steps: int = 15  # decisions per episode (max_action_len)
     eval_every: int = 2_500  # iterations between evaluations + checkpoints (official: 2500)
     eval_splits: tuple[str, ...] = ("val_seen", "val_unseen")  # splits evaluated greedily at each eval
@@ -89,9 +142,9 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name in ("iterations", "batch_size", "max_steps", "eval_every", "eval_batch_size"):
             check_int(getattr(self, name), WHERE, name, 1)
-        for name in ("eval_limit", "threads", "seed", "bc_warmup", "sap_warmup", "lr_decay_start"):
+        for name in ("eval_limit", "threads", "seed", "bc_warmup", "lr_decay_start"):
             check_int(getattr(self, name), WHERE, name, 0)
-        for name in ("official_loss", "geometry_ensemble", "blind", "bf16"):
+        for name in ("official_loss", "blind", "bf16"):
             check_bool(getattr(self, name), WHERE, name)
         for name in ("lr", "grad_clip"):
             check_number(getattr(self, name), WHERE, name, "a positive number", low_open=True)
@@ -122,15 +175,8 @@ class TrainConfig:
                 f"expected one of {', '.join(DAGGER_FEEDBACKS)}, got {self.dagger_feedback!r}",
                 field="dagger_feedback",
             )
-        if self.expert_cost not in EXPERT_COSTS:
-            raise InputError(
-                WHERE, f"expected one of {', '.join(EXPERT_COSTS)}, got {self.expert_cost!r}", field="expert_cost"
-            )
         check_number(self.expl_max_ratio, WHERE, "expl_max_ratio", "a number in [0, 1]", 0.0, 1.0)
         check_number(self.expert_mix, WHERE, "expert_mix", "a probability in [0, 1]", 0.0, 1.0)
-        check_number(
-            self.geometry_dropout, WHERE, "geometry_dropout", "a probability in [0, 1)", 0.0, 1.0, high_open=True
-        )
         check_number(self.train_fraction, WHERE, "train_fraction", "a fraction in (0, 1]", 0.0, 1.0, low_open=True)
         if self.best_split not in self.eval_splits:
             raise InputError(
@@ -139,14 +185,6 @@ class TrainConfig:
         if self.official_loss and self.mode != "bc+dagger":
             raise InputError(
                 WHERE, "official_loss=True keeps only the DAgger term; it needs mode 'bc+dagger'", field="official_loss"
-            )
-        if self.blind and self.sap_warmup:
-            # measured: with no views and no geometry every ghost node's input is the same, the policy learns one
-            # constant logit and its head's ReLUs die; BC afterwards never moved it (loss 10.1 -> 10.1, SR 5%)
-            raise InputError(
-                WHERE,
-                "sap_warmup needs view latents: a blind policy with its geometry masked sees no input (it collapses to constant logits); use sap_warmup 0 for the blind control",
-                field="sap_warmup",
             )
         if not isinstance(self.policy, PolicyConfig):
             raise InputError(WHERE, f"expected a PolicyConfig, got {type(self.policy).__name__}", field="policy")
@@ -163,58 +201,31 @@ class TrainConfig:
         t = min(1.0, (iteration - self.lr_decay_start) / (self.iterations - self.lr_decay_start))
         return self.lr_final + (self.lr - self.lr_final) * 0.5 * (1.0 + math.cos(math.pi * t))
 
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["eval_splits"] = list(self.eval_splits)
-        return d
 
-    @classmethod
-    def from_dict(cls, data: dict[str, Any], source: str = WHERE) -> TrainConfig:
-        """Inverse of `to_dict`; an unknown key raises (no silently dropped typos)."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InputError(source, f"unknown field(s) {unknown}; known: {sorted(known)}")
-        data = dict(data)
-        if "eval_splits" in data:
-            data["eval_splits"] = tuple(data["eval_splits"])
-        if isinstance(data.get("policy"), dict):
-            try:
-                data["policy"] = PolicyConfig.from_dict(data["policy"])
-            except (ValueError, TypeError) as e:
-                raise InputError(source, str(e), field="policy") from None
-        try:
-            return cls(**data)
-        except TypeError as e:
-            raise InputError(source, str(e)) from None
-        except InputError as e:  # __post_init__ names WHERE; name the file it came from instead
-            if e.path != WHERE:  # another input (e.g. the NAVGPT2_BF16 of a default): keep its name
-                raise
-            raise InputError(source, e.what, record=e.record, field=e.field) from None
+# knobs removed since (docs/experiments.md keeps where each lived): a saved config may carry one at this value,
+# the only behaviour the code still has
+RETIRED = {"expert_cost": "full", "sap_warmup": 0, "geometry_dropout": 0.0, "geometry_ensemble": False}
 
-    @classmethod
-    def from_json(cls, path: str | Path, **overrides: Any) -> TrainConfig:
-        """A JSON preset (e.g. manifests/train_demo.json) with keyword overrides on top (None = keep)."""
-        data = read_json(path)
-        if not isinstance(data, dict):
-            raise InputError(path, "expected a JSON object of TrainConfig fields")
-        return cls.from_dict(data, str(path)).replace(**overrides)
 
-    def replace(self, **overrides: Any) -> TrainConfig:
-        """A copy with the given fields changed; None values are ignored; `policy` may be a dict of fields."""
-        changes = {k: v for k, v in overrides.items() if v is not None}
-        known = {f.name for f in dataclasses.fields(self)}
-        unknown = sorted(set(changes) - known)
-        if unknown:
-            raise InputError(WHERE, f"unknown field(s) {unknown}; known: {sorted(known)}")
-        if isinstance(changes.get("policy"), dict):
-            try:
-                changes["policy"] = dataclasses.replace(self.policy, **changes["policy"])
-            except (ValueError, TypeError) as e:
-                raise InputError(WHERE, str(e), field="policy") from None
-        if "eval_splits" in changes:
-            changes["eval_splits"] = tuple(changes["eval_splits"])
-        return dataclasses.replace(self, **changes)
+def load_train_config(
+    preset: str | Path | None = "demo",
+    overrides: Mapping[str, Any] | None = None,
+    flags: Mapping[str, Any] | None = None,
+) -> TrainConfig:
+    """`TrainConfig` from a preset name (manifests/train_<name>.json) or JSON path, then `overrides` (`--set`),
+    then `flags` (named options); see `pipeline.common.config.load`."""
+    return load(TrainConfig, preset, overrides, prefix="train", flags=flags)
 
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2)
+
+def saved_train_config(data: Any, source: str | Path) -> TrainConfig:
+    """The `TrainConfig` a checkpoint or run directory saved (`to_dict`); a removed knob is accepted at its
+    only remaining value and refused at any other."""
+    if not isinstance(data, dict):
+        raise InputError(source, "expected an object of TrainConfig fields", field="train_config")
+    data = dict(data)
+    for name, value in RETIRED.items():
+        if name in data and data.pop(name) != value:
+            raise InputError(
+                source, f"was trained with {name}, an option since removed (docs/experiments.md)", field=name
+            )
+    return build(TrainConfig, data, lambda field: str(source))

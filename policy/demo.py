@@ -10,7 +10,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-PRESET = Path(__file__).resolve().parents[1] / "manifests" / "train_demo.json"
 EXTRACT_SPLITS = ("val_unseen", "val_seen", "train")
 
 
@@ -21,18 +20,20 @@ class DemoConfig:
     seed: int = 0  # world and training seed
     size: str = "default"  # demo world size: default | tiny | large
     workers: int = 0  # extraction: dask workers (0 = this process)
-    preset: Path = PRESET  # TrainConfig JSON
+    preset: str = "demo"  # TrainConfig preset (manifests/train_<name>.json) or JSON path
     iterations: int | None = None  # override the preset's iterations
 
 
 def run_demo(cfg: DemoConfig, echo=print) -> str:
     from pipeline.demo import generate_world
-    from pipeline.store.extract import ExtractConfig, run_extract
+    from pipeline.demo.job import check_size
     from pipeline.r2r.scoring import format_table
+    from pipeline.store.extract import ExtractConfig, run_extract
+    from policy.config import load_train_config
     from policy.predict import evaluate_checkpoint
     from policy.train import train_policy
-    from policy.config import TrainConfig
 
+    check_size(cfg.size)
     times: dict[str, float] = {}
     t = time.perf_counter()
     echo(str(generate_world(cfg.world, seed=cfg.seed, size=cfg.size)))
@@ -43,13 +44,14 @@ def run_demo(cfg: DemoConfig, echo=print) -> str:
         echo(run_extract(ExtractConfig(split=split, data_dir=cfg.world, store=store, workers=cfg.workers)).paragraph())
     times["extract"] = time.perf_counter() - t
     t = time.perf_counter()
-    train_cfg = TrainConfig.from_json(cfg.preset, iterations=cfg.iterations, seed=cfg.seed)
+    flags = {"seed": cfg.seed} if cfg.iterations is None else {"seed": cfg.seed, "iterations": cfg.iterations}
+    train_cfg = load_train_config(cfg.preset, flags=flags)
     summary = train_policy(train_cfg, store, cfg.world, cfg.run / "policy", resume=True)
     echo(summary.table())
     times["train"] = time.perf_counter() - t
     t = time.perf_counter()
-    report = evaluate_checkpoint(cfg.run / "policy" / "best.safetensors", store, cfg.world, "val_unseen",
-                                 out_dir=cfg.run / "policy")  # fmt: skip
+    best = cfg.run / "policy" / "best.safetensors"
+    report = evaluate_checkpoint(best, store, cfg.world, "val_unseen", out_dir=cfg.run / "policy")
     times["evaluate"] = time.perf_counter() - t
     timing = ", ".join(f"{k} {v:.0f} s" for k, v in times.items())
     return f"val_unseen, best checkpoint ({timing}; total {sum(times.values()):.0f} s)\n{format_table(report)}"

@@ -12,10 +12,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.common.errors import InputError
 from pipeline.r2r.annotations import Episode
 from pipeline.r2r.candidates import Candidate, snap_to_view, view_heading_elevation, viewpoint_candidates
 from pipeline.r2r.datadir import DataDir
-from pipeline.common.errors import InputError
 from pipeline.r2r.graph import NavGraph
 from pipeline.store.latents import LatentStore
 from policy.byte_cache import ByteCache
@@ -48,8 +48,9 @@ class EpisodeState:
 class NavEnv:
     """Episodes of one data dir read through one latent store; `blind` zeroes every view latent."""
 
-    def __init__(self, data: DataDir, store: LatentStore, *, blind: bool = False,
-                 cache_bytes: int = UNIT_CACHE_BYTES) -> None:  # fmt: skip
+    def __init__(
+        self, data: DataDir, store: LatentStore, *, blind: bool = False, cache_bytes: int = UNIT_CACHE_BYTES
+    ) -> None:
         self.data = data
         self.store = store
         self.blind = blind
@@ -129,35 +130,24 @@ class NavEnv:
         return [self.store.instruction_latents(ep.instr_id) for ep in episodes]
 
 
-EXPERT_COSTS = ("full", "walked")
-
-
-def expert_action(st: EpisodeState, node_ids: list[str], cost: str = "full") -> int:
-    """DUET `_teacher_action`: 0 (STOP) at the goal, else the unvisited node v minimising d(cur, v) + d(v, goal).
+def expert_action(st: EpisodeState, node_ids: list[str]) -> int:
+    """DUET `_teacher_action`: 0 (STOP) at the goal, else the unvisited node v minimising d(cur, v) + d(v, goal),
+    both geodesics on the full graph.
 
     `node_ids` are the graph-batch nodes after STOP (index k -> batch node k + 1); the first index wins ties.
-    `cost` "full" (DUET) takes both terms as full-graph geodesics. "walked" (our deviation, `TrainConfig.expert_cost`)
-    takes d(cur, v) on the agent's partial graph, the path `NavEnv.move` really walks to reach v: off the route the
-    full graph's d(cur, v) can be a shortcut the agent does not know, so DUET's label may send it to a ghost
-    several hops back that costs more to reach than a nearer one. On the ground-truth path both rules agree (the
-    next node is a candidate, one edge away on either graph), so teacher-forced labels do not change.
     """
-    if cost not in EXPERT_COSTS:
-        raise ValueError(f"expert_action: cost must be one of {EXPERT_COSTS}, got {cost!r}")
     goal = st.episode.goal
     if st.viewpoint == goal:
         return 0
     g = st.graph
     d = g.distances
     cur, gi = g.index[st.viewpoint], g.index[goal]
-    walked = st.gmap.distances[st.gmap.index[st.viewpoint]] if cost == "walked" else None
     best, best_d = -1, np.inf
     for k, vp in enumerate(node_ids):
         if vp in st.gmap.visited_step:
             continue
         j = g.index[vp]
-        to_v = d[cur, j] if walked is None else walked[st.gmap.index[vp]]
-        c = to_v + d[j, gi]
+        c = d[cur, j] + d[j, gi]
         if c < best_d:
             best, best_d = k + 1, c
     return best if best > 0 else 0

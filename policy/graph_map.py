@@ -4,15 +4,13 @@ Visited nodes are the viewpoints the agent stood on; ghost nodes are viewpoints 
 visited. Edges are the observed (viewpoint -> candidate) pairs, weighted by their 3-D distance; shortest paths and
 distances on this *partial* graph drive the GASA attention bias, the position features and multi-hop moves.
 
-Node embeddings (DUET `update_node_embed`): a visited node's embedding is the mean of its candidate-view
-embeddings at its last visit (rewritten); a ghost node's is the running mean of every observation of it.
+Node embeddings (DUET `update_node_embed`) are not kept here: `policy.features.node_embeddings` computes them
+from the decision log's recipes, for the rollout and the loss alike.
 """
 
 from __future__ import annotations
 
 import numpy as np
-import torch
-from torch import Tensor
 
 
 class GraphMap:
@@ -21,8 +19,6 @@ class GraphMap:
         self.index: dict[str, int] = {}
         self.visited_step: dict[str, int] = {}  # viewpoint -> last visit decision step (0-based)
         self.stop_prob: dict[str, float] = {}  # viewpoint -> stop probability at its last visit
-        self._embed_sum: dict[str, Tensor] = {}
-        self._embed_count: dict[str, int] = {}
         self._w = np.zeros((0, 0))  # [K, K] edge weights, inf = no edge
         self._dist: np.ndarray | None = None
         self._next: np.ndarray | None = None
@@ -49,24 +45,6 @@ class GraphMap:
             if self._w[i, j] > d:
                 self._w[i, j] = self._w[j, i] = float(d)
                 self._dist = None
-
-    def embed(self, vp: str, embed: Tensor, candidates: list[str], cand_embeds: Tensor) -> None:
-        """Rewrite the visited node's embedding [H]; add one observation [H] to each unvisited candidate."""
-        self._embed_sum[vp] = embed
-        self._embed_count[vp] = 1
-        for c, cvp in enumerate(candidates):
-            if cvp in self.visited_step:
-                continue
-            if cvp in self._embed_sum:
-                self._embed_sum[cvp] = self._embed_sum[cvp] + cand_embeds[c]
-                self._embed_count[cvp] += 1
-            else:
-                self._embed_sum[cvp] = cand_embeds[c]
-                self._embed_count[cvp] = 1
-
-    def embeddings(self) -> Tensor:
-        """[K, H] node embeddings in node order."""
-        return torch.stack([self._embed_sum[v] / self._embed_count[v] for v in self.nodes])
 
     def _floyd(self) -> None:
         k = len(self.nodes)

@@ -229,9 +229,14 @@ class GraphLayer(nn.Module):
         self.drop = Dropout(dropout)
 
     def forward(
-        self, x: Tensor, kv: tuple[Tensor, Tensor] | None, instr_bias: Tensor, self_bias: Tensor,
-        packing: Packing | None = None, episode_packing: Packing | None = None,
-    ) -> Tensor:  # fmt: skip
+        self,
+        x: Tensor,
+        kv: tuple[Tensor, Tensor] | None,
+        instr_bias: Tensor,
+        self_bias: Tensor,
+        packing: Packing | None = None,
+        episode_packing: Packing | None = None,
+    ) -> Tensor:
         """x: [R, N, H] nodes, or their real tokens [T, H] with `packing` (token-wise ops then skip the padding)
         and `episode_packing` (the same tokens grouped by episode, for the cross-attention)."""
         if self.cross is not None:

@@ -6,10 +6,8 @@ views before the policy reads them; our cached view latents never saw the instru
 views and words in one space (InstructBLIP projects the Q-former's queries into the LLM's input space; the demo's
 `pretrain-tiny --align-weight 1` trains the tiny one to), the cosine similarity between a view's pooled latent and
 each instruction token, with no learned weight, already says which word a view shows, as CLIP-Nav (Dorbala et al.,
-2022) scores views against instruction phrases with frozen CLIP. The policy's learned cross-attention has to find
-that map from 36 houses; measured on the aligned demo store (val_unseen ground-truth steps), a parameter-free
-read of these features (the candidate with the highest contrast similarity near the step's expected place in the
-instruction) picks the next path node at 51% of the steps against 27% by chance.
+2022) scores views against instruction phrases with frozen CLIP. The policy's learned cross-attention would have
+to find that map from few houses; these features hand it over (docs/experiments.md has what they measured).
 
 Per candidate c of a step t, with v_c its unit pooled view latent and u_j the unit latent of token j:
   s_cj = v_c . u_j - mean_c' v_c' . u_j     (contrast: what this candidate shows that the others do not)
@@ -20,8 +18,7 @@ A blind policy's views are zeros, so its features are zeros.
 
 `window` > 1 (`PolicyConfig.match_window`) first replaces each token latent by the mean of the `window` tokens
 around it (`phrase_means`): the tiny VLM's alignment objective pairs a pooled view latent with the *mean* latent of
-a phrase ("the red table", split into sub-word tokens), not with single tokens; on the aligned demo store a window
-of 3 raises the parameter-free read above from 50.7% to 54.1% of the steps (README, docs/experiments.md).
+a phrase ("the red table", split into sub-word tokens), not with single tokens.
 """
 
 from __future__ import annotations

@@ -21,14 +21,13 @@ features (see `policy.batch.location_features`) where DUET takes 7-d.
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
 
 from policy.batch import LOC_DIM, GraphBatch, InstructionBatch, LocalBatch, PanoramaBatch
+from policy.config import PolicyConfig
 from policy.layers import (
     LN_EPS,
     ClsHead,
@@ -43,86 +42,6 @@ from policy.layers import (
     padded,
 )
 from policy.match import match_dim
-
-ABLATIONS = ("full", "no-policy")
-ATTENTION_KERNELS = ("math", "sdpa")
-
-
-@dataclass(frozen=True)
-class PolicyConfig:
-    hidden: int = 768  # policy width H (BERT-base, as DUET / NavGPT-2)
-    heads: int = 12  # attention heads; must divide hidden
-    pano_layers: int = 2  # pre-LN transformer layers over the current candidates (num_pano_layers)
-    graph_layers: int = 4  # cross-modal GASA layers (num_x_layers)
-    ffn: int = 3072  # feed-forward width (intermediate_size)
-    dropout: float = 0.1  # hidden and attention-probability dropout (hidden_dropout_prob)
-    feat_dropout: float = 0.4  # dropout on the view latents in training (DUET `--feat_dropout 0.4`, `drop_env`)
-    step_table: int = 100  # rows of the node step embedding (NavGPT-2 nn.Embedding(100, H))
-    n_query: int = 32  # latent tokens per view (Q-former queries), merged by a learned 1x1 Conv1d
-    ablation: str = "full"  # "full" | "no-policy": Table 5 "w/o policy model" (NavGPT-2 single_action_head)
-    dynamic_fusion: bool = False  # DUET local branch + learned global/local fusion (the official XL log used it)
-    attention: str = "math"  # attention kernel: "math" (explicit softmax) | "sdpa"
-    match_bins: int = 0  # > 0: add `policy.match` features with this many instruction bins (0 = paper)
-    match_only: bool = False  # the views enter through the match features alone (no learned view-latent embedding)
-    match_window: int = 1  # > 1: match views to means of this many instruction tokens (`phrase_means`)
-
-    def __post_init__(self) -> None:
-        for name in ("hidden", "heads", "graph_layers", "ffn", "step_table", "n_query", "match_window"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"PolicyConfig.{name} must be a positive int, got {value!r}")
-        for name in ("pano_layers", "match_bins"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                raise ValueError(f"PolicyConfig.{name} must be an int >= 0, got {value!r}")
-        if self.hidden % self.heads:
-            raise ValueError(f"PolicyConfig.hidden={self.hidden} is not a multiple of heads={self.heads}")
-        for name in ("dropout", "feat_dropout"):
-            if not 0.0 <= getattr(self, name) < 1.0:
-                raise ValueError(f"PolicyConfig.{name} must be in [0, 1), got {getattr(self, name)!r}")
-        if self.ablation not in ABLATIONS:
-            raise ValueError(f"PolicyConfig.ablation must be one of {ABLATIONS}, got {self.ablation!r}")
-        if self.attention not in ATTENTION_KERNELS:
-            raise ValueError(f"PolicyConfig.attention must be one of {ATTENTION_KERNELS}, got {self.attention!r}")
-        if not isinstance(self.match_only, bool):
-            raise ValueError(f"PolicyConfig.match_only must be true or false, got {self.match_only!r}")
-        if self.match_only and not self.match_bins:
-            raise ValueError("PolicyConfig.match_only=True needs match_bins > 0 (the features it keeps)")
-        if self.match_window > 1 and not self.match_bins:
-            raise ValueError(f"PolicyConfig.match_window={self.match_window} needs match_bins > 0")
-        if self.dynamic_fusion and self.ablation == "no-policy":
-            raise ValueError("PolicyConfig.dynamic_fusion=True needs ablation='full' (the local branch cross-attends)")
-
-    @property
-    def cross_attention(self) -> bool:
-        """False for "no-policy": NavGPT-2 sets global_cross_attn=False with single_action_head."""
-        return self.ablation == "full"
-
-    @property
-    def n_graph_layers(self) -> int:
-        """ "no-policy" runs one GASA + FFN layer (NavGPT-2 single_action_head sets num_x_layers=1)."""
-        return self.graph_layers if self.cross_attention else 1
-
-    @property
-    def n_pano_layers(self) -> int:
-        """ "no-policy" has no panorama transformer (single_action_head sets num_pano_layers=0)."""
-        return self.pano_layers if self.cross_attention else 0
-
-    @property
-    def n_instruction_layers(self) -> int:
-        """Cross-attention layers fed by `InstructionMemory`: the global layers, then the local ones."""
-        if not self.cross_attention:
-            return 0
-        return self.n_graph_layers * (2 if self.dynamic_fusion else 1)
-
-    @classmethod
-    def from_dict(cls, data: dict) -> PolicyConfig:
-        """Inverse of dataclasses.asdict; an unknown key raises (no silently dropped typos)."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"PolicyConfig: unknown field(s) {unknown}; known: {sorted(known)}")
-        return cls(**data)
 
 
 class InstructionMemory(NamedTuple):
@@ -263,8 +182,10 @@ class GASAPolicy(nn.Module):
             assert self.match_norm is not None
             if pano.match is None or pano.match.shape != (b, c, self.match_linear.in_features):
                 got = None if pano.match is None else tuple(pano.match.shape)
-                raise ValueError(f"encode_panorama: match_bins={self.cfg.match_bins} needs match features "
-                                 f"[{b}, {c}, {self.match_linear.in_features}], got {got}")  # fmt: skip
+                raise ValueError(
+                    f"encode_panorama: match_bins={self.cfg.match_bins} needs match features "
+                    f"[{b}, {c}, {self.match_linear.in_features}], got {got}"
+                )
             x = x + self.match_norm(self.match_linear(pano.match.to(x.dtype)))
         if self.use_loc:
             assert self.loc_linear is not None and self.loc_norm is not None and self.pano_norm is not None
@@ -390,7 +311,6 @@ def count_parameters(model: nn.Module) -> int:
 __all__ = [
     "GASAPolicy",
     "InstructionMemory",
-    "PolicyConfig",
     "PolicyFlops",
     "count_parameters",
     "policy_flops",

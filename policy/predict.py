@@ -11,32 +11,36 @@ from typing import NamedTuple
 
 import torch
 
+from pipeline.common.jsonio import atomic_write_json
 from pipeline.r2r.annotations import Episode
 from pipeline.r2r.datadir import DataDir
-from pipeline.common.jsonio import atomic_write_json
+from pipeline.r2r.predictions import flatten_trajectory
+from pipeline.r2r.scoring import Report, format_table, score_trajectories
 from pipeline.store.latents import LatentStore
 from policy.checkpoint import CheckpointMeta, load_policy
 from policy.env import NavEnv
-from pipeline.r2r.scoring import Report, score_trajectories
 from policy.model import GASAPolicy
-from pipeline.r2r.predictions import flatten_trajectory
-from policy.rollout import MAX_STEPS, ViewEmbeddingCache, rollout
+from policy.rollout import MAX_STEPS, rollout
+from policy.view_cache import ViewEmbeddingCache
 
 
 @torch.no_grad()
 def predict(
-    model: GASAPolicy, env: NavEnv, episodes: list[Episode], *, batch_size: int = 16, bf16: bool | None = None,
-    max_steps: int = MAX_STEPS, mask_geometry: bool = False, geometry_ensemble: bool = False,
-) -> list[dict]:  # fmt: skip
+    model: GASAPolicy,
+    env: NavEnv,
+    episodes: list[Episode],
+    *,
+    batch_size: int = 16,
+    bf16: bool | None = None,
+    max_steps: int = MAX_STEPS,
+) -> list[dict]:
     """Leaderboard-format trajectories of greedy rollouts, `batch_size` episodes stepping together (`bf16` None =
     where bf16 is native, `pipeline.common.precision`), in the order of `episodes`.
 
     Batches are formed scan by scan (a stable sort; R2R files interleave scans), so a batch reads the store
     chunks of one or two scans and the store's LRU cache holds a split's working set of any size. A greedy
     rollout of an episode does not depend on its batch-mates (padding is masked; tests check it). The views'
-    token merge is computed once per view for the whole call (`policy.rollout.ViewEmbeddingCache`).
-    `mask_geometry`: the policy reads no location features (`policy.rollout.rollout`), a diagnostic;
-    `geometry_ensemble`: it acts on the mean of its log-probabilities with and without them (`rollout`).
+    token merge is computed once per view for the whole call (`policy.view_cache.ViewEmbeddingCache`).
     """
     was_training = model.training
     model.eval()
@@ -45,9 +49,8 @@ def predict(
     view_cache = ViewEmbeddingCache()  # the weights are fixed for this call
     for k in range(0, len(order), batch_size):
         idx = order[k : k + batch_size]
-        res = rollout(model, env, [episodes[i] for i in idx], "argmax", max_steps=max_steps, bf16=bf16,
-                      mask_geometry=mask_geometry, geometry_ensemble=geometry_ensemble,
-                      view_cache=view_cache)  # fmt: skip
+        batch = [episodes[i] for i in idx]
+        res = rollout(model, env, batch, "argmax", max_steps=max_steps, bf16=bf16, view_cache=view_cache)
         for i, traj in zip(idx, res.trajectories(), strict=True):
             out[i] = traj
     model.train(was_training)
@@ -69,8 +72,14 @@ class OpenedCheckpoint(NamedTuple):
     env: NavEnv
 
 
-def open_checkpoint(checkpoint: str | Path, store: str | Path, data_dir: str | Path, split: str,
-                    blind: bool | None = None, limit: int = 0) -> OpenedCheckpoint:  # fmt: skip
+def open_checkpoint(
+    checkpoint: str | Path,
+    store: str | Path,
+    data_dir: str | Path,
+    split: str,
+    blind: bool | None = None,
+    limit: int = 0,
+) -> OpenedCheckpoint:
     """A checkpoint with the store it must fit and the split's episodes, ready for greedy rollouts; every bad input
     is an InputError. `blind` None = as trained; `limit` > 0 keeps the first `limit` episodes."""
     latents = LatentStore(store)
@@ -91,18 +100,26 @@ def evaluate_checkpoint(
     out_dir: str | Path | None = None,
     batch_size: int = 16,
     limit: int = 0,
-    geometry_ensemble: bool | None = None,
 ) -> Report:
     """Greedy rollouts of a checkpoint over `split`; writes `{split}_predictions.json` and `{split}_metrics.json`
-    into `out_dir` when given. `blind` and `geometry_ensemble` None = as trained (`TrainConfig`). `limit` > 0
+    into `out_dir` when given. `blind` None = as trained (`TrainConfig.blind`). `limit` > 0
     keeps the first `limit` episodes."""
     model, meta, data, episodes, env = open_checkpoint(checkpoint, store, data_dir, split, blind, limit)
-    ensemble = meta.train.geometry_ensemble if geometry_ensemble is None else geometry_ensemble
-    preds = predict(model, env, episodes, batch_size=batch_size, bf16=meta.train.bf16, max_steps=meta.train.max_steps,
-                    geometry_ensemble=ensemble)  # fmt: skip
+    train = meta.train
+    preds = predict(model, env, episodes, batch_size=batch_size, bf16=train.bf16, max_steps=train.max_steps)
     report = score_predictions(split, preds, episodes, data)
     if out_dir is not None:
         out = Path(out_dir)
         atomic_write_json(out / f"{split}_predictions.json", preds, indent=None)
         atomic_write_json(out / f"{split}_metrics.json", report.to_json())
     return report
+
+
+def evaluate_checkpoint_job(checkpoint, store, data_dir, split: str, blind: bool | None = None, output=None) -> str:
+    """`navgpt2 evaluate --checkpoint`: predictions and metrics beside `output` (else beside the checkpoint),
+    the metrics JSON also at `output` when given; returns what the command prints."""
+    out_dir = Path(output).parent if output else Path(checkpoint).parent
+    report = evaluate_checkpoint(checkpoint, store, data_dir, split, blind=blind, out_dir=out_dir)
+    if output is not None:
+        atomic_write_json(output, report.to_json())
+    return f"predictions -> {out_dir / f'{split}_predictions.json'}\n{format_table(report)}"

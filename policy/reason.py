@@ -9,32 +9,27 @@ in `navgpt2 evaluate`; the reasoning re-encodes the candidate views online with 
 
 from __future__ import annotations
 
-import base64
-import html
-import io
-import json
 import logging
 import math
-import re
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from pipeline.common.errors import InputError, check_int, check_number
 from pipeline.r2r.candidates import view_heading_elevation
 from pipeline.r2r.datadir import DataDir
-from pipeline.common.errors import InputError
-from pipeline.common.jsonio import atomic_write_bytes
+from pipeline.r2r.predictions import flatten_trajectory
+from pipeline.r2r.scoring import score_trajectories
 from pipeline.store.latents import LatentStore
 from policy.checkpoint import load_policy
 from policy.env import NavEnv
-from pipeline.r2r.scoring import score_trajectories
-from pipeline.r2r.predictions import flatten_trajectory
 from policy.rollout import rollout
 
 log = logging.getLogger(__name__)
 AGREEMENTS = ("agree", "disagree", "no commitment")
+WHERE = "reason config"  # what an InputError names; `pipeline.common.config.load` names the option
 
 
 @dataclass(frozen=True)
@@ -45,11 +40,17 @@ class ReasonConfig:
     backbone: str | None = None  # VLM preset; None = the store's backbone
     backbone_path: Path | None = None  # local HF dir of the backbone
     images: str = "demo"  # image source for the candidate views: "demo" | view-image dir | .h5 | .lmdb
-    num_beams: int = 5  # official generation defaults ...
-    repetition_penalty: float = 1.5
-    max_new_tokens: int = 256
-    length_penalty: float = 1.0
+    num_beams: int = 5  # beam width (official generation default)
+    repetition_penalty: float = 1.5  # official generation default
+    max_new_tokens: int = 256  # official generation default
+    length_penalty: float = 1.0  # official generation default
     out: Path | None = None  # HTML/PNG/JSONL here
+
+    def __post_init__(self) -> None:
+        for name in ("num_beams", "max_new_tokens"):
+            check_int(getattr(self, name), WHERE, name, 1)
+        check_number(self.repetition_penalty, WHERE, "repetition_penalty", "a positive number", low_open=True)
+        check_number(self.length_penalty, WHERE, "length_penalty", "a number", -math.inf)
 
 
 @dataclass
@@ -66,10 +67,12 @@ class StepRecord:
 
     def block(self) -> str:
         cands = "; ".join(f"{c['index']}: {c['degrees']:+.0f} deg {c['direction']}" for c in self.candidates)
-        return (f"step {self.step} at {self.viewpoint[:8]}  candidates [{cands}]\n"
-                f"  reasoning: {self.reasoning or '(empty)'}\n"
-                f"  policy: {self.action}; reasoning commits to: {self.commitment} -> {self.agreement}"
-                + (f"; names the destination: {self.grounding}" if self.grounding else ""))  # fmt: skip
+        return (
+            f"step {self.step} at {self.viewpoint[:8]}  candidates [{cands}]\n"
+            f"  reasoning: {self.reasoning or '(empty)'}\n"
+            f"  policy: {self.action}; reasoning commits to: {self.commitment} -> {self.agreement}"
+            + (f"; names the destination: {self.grounding}" if self.grounding else "")
+        )
 
 
 @dataclass
@@ -93,20 +96,25 @@ class ReasonReport:
         g = [s.grounding for s in self.steps if s.grounding is not None]
         if not g:
             return None
-        return {"decision": sum(x == "decision" for x in g) / len(g), "anywhere": sum(x != "no" for x in g) / len(g),
-                "steps": len(g)}  # fmt: skip
+        return {
+            "decision": sum(x == "decision" for x in g) / len(g),
+            "anywhere": sum(x != "no" for x in g) / len(g),
+            "steps": len(g),
+        }
 
     def summary(self) -> str:
         counts = Counter(s.agreement for s in self.steps)
         lines = [
             f"{len(self.metrics)} episodes, {len(self.steps)} steps; agreement {100 * self.agreement_rate():.1f}% "
-            f"({', '.join(f'{k} {counts.get(k, 0)}' for k in AGREEMENTS)})",  # fmt: skip
+            f"({', '.join(f'{k} {counts.get(k, 0)}' for k in AGREEMENTS)})",
             "by step: " + ", ".join(f"{k}: {100 * v:.0f}%" for k, v in self.by_step().items()),
         ]
         g = self.grounding_rates()
         if g is not None:
-            lines.append(f"grounding: {100 * g['decision']:.1f}% of {g['steps']} steps name the chosen candidate's "
-                         f"destination in the decision sentence ({100 * g['anywhere']:.1f}% anywhere)")  # fmt: skip
+            lines.append(
+                f"grounding: {100 * g['decision']:.1f}% of {g['steps']} steps name the chosen candidate's "
+                f"destination in the decision sentence ({100 * g['anywhere']:.1f}% anywhere)"
+            )
         for iid, m in list(self.metrics.items())[:5]:
             lines.append(f"{iid}: " + "  ".join(f"{k} {m[k]:.2f}" for k in ("TL", "NE", "SR", "SPL", "nDTW")))
         return "\n".join(lines)
@@ -132,10 +140,13 @@ def _episodes(data: DataDir, store: LatentStore, instr_ids: list[str] | None, sp
     return [(split, ep) for ep in (eps[:limit] if limit else eps)]
 
 
-def run_reason(cfg: ReasonConfig, instr_ids: list[str] | None = None, split: str | None = None, limit: int = 0,
-               echo=print) -> ReasonReport:  # fmt: skip
-    from pipeline.vlm import backbone as vlm_mod
+def run_reason(
+    cfg: ReasonConfig, instr_ids: list[str] | None = None, split: str | None = None, limit: int = 0, echo=print
+) -> ReasonReport:
+    if limit < 0:
+        raise InputError("--limit", f"expected >= 0, got {limit}")
     from pipeline.store.units import make_source
+    from pipeline.vlm import backbone as vlm_mod
     from pipeline.vlm.prompts import direction_word
     from pipeline.vlm.reasoner import GenerationConfig, agreement, commitment, reason_step
 
@@ -152,8 +163,9 @@ def run_reason(cfg: ReasonConfig, instr_ids: list[str] | None = None, split: str
         from pipeline.demo.captions import DemoLabeller
 
         labeller = DemoLabeller(cfg.data_dir)
-    res = rollout(model.eval(), env, [ep for _, ep in chosen_eps], "argmax", bf16=meta.train.bf16, max_steps=meta.train.max_steps,
-                  geometry_ensemble=meta.train.geometry_ensemble)  # as `navgpt2 evaluate` rolls it out  # fmt: skip
+    episodes = [ep for _, ep in chosen_eps]
+    train = meta.train  # rolled out as `navgpt2 evaluate` rolls it out
+    res = rollout(model.eval(), env, episodes, "argmax", bf16=train.bf16, max_steps=train.max_steps)
     steps: list[StepRecord] = []
     seen_step: Counter = Counter()
     for s in range(len(res.log)):
@@ -169,8 +181,10 @@ def run_reason(cfg: ReasonConfig, instr_ids: list[str] | None = None, split: str
         ix = sorted({c.view_index for c in cands})
         batch = source.load(ep.scan, vp, ix)
         pick = [ix.index(c.view_index) for c in cands]
-        views = type(batch)(None if batch.pixels is None else batch.pixels[pick],
-                            None if batch.vit_features is None else batch.vit_features[pick])  # fmt: skip
+        views = type(batch)(
+            None if batch.pixels is None else batch.pixels[pick],
+            None if batch.vit_features is None else batch.vit_features[pick],
+        )
         out = reason_step(vlm, ep.instruction, views, rel, gen)
         chosen = res.log.chosen[s]
         idx = _candidate_of(env, res.states[res.log.episode[s]], vp, chosen, cands)
@@ -180,15 +194,29 @@ def run_reason(cfg: ReasonConfig, instr_ids: list[str] | None = None, split: str
         else:
             agree = agreement(com, idx, out.rel_degrees)
         rec = StepRecord(
-            instr_id=ep.instr_id, step=t, viewpoint=vp,
-            candidates=[{"index": i, "viewpoint": c.viewpoint, "degrees": d, "direction": direction_word(d), "view_index": c.view_index}
-                        for i, (c, d) in enumerate(zip(cands, out.rel_degrees, strict=True))],
+            instr_id=ep.instr_id,
+            step=t,
+            viewpoint=vp,
+            candidates=[
+                {
+                    "index": i,
+                    "viewpoint": c.viewpoint,
+                    "degrees": d,
+                    "direction": direction_word(d),
+                    "view_index": c.view_index,
+                }
+                for i, (c, d) in enumerate(zip(cands, out.rel_degrees, strict=True))
+            ],
             reasoning=out.text,
-            commitment={"candidate": f"candidate {com.candidate}", "direction": f"direction {com.direction}"}.get(com.kind, com.kind),
+            commitment={"candidate": f"candidate {com.candidate}", "direction": f"direction {com.direction}"}.get(
+                com.kind, com.kind
+            ),
             action="stop" if chosen is None else (f"candidate {idx}" if idx is not None else f"ghost {chosen[:8]}"),
             agreement=agree,
-            grounding=None if labeller is None or idx is None else _grounding(labeller, ep.scan, vp, cands[idx].viewpoint, out.text),
-        )  # fmt: skip
+            grounding=None
+            if labeller is None or idx is None
+            else _grounding(labeller, ep.scan, vp, cands[idx].viewpoint, out.text),
+        )
         steps.append(rec)
         echo(rec.block())
     preds = res.trajectories()
@@ -202,7 +230,9 @@ def run_reason(cfg: ReasonConfig, instr_ids: list[str] | None = None, split: str
         metrics.update(report.per_episode)
     rep = ReasonReport(steps, metrics)
     if cfg.out is not None:
-        rep.files = _write_outputs(cfg.out, rep, chosen_eps, preds, data, source)
+        from policy.reason_pages import write_outputs
+
+        rep.files = write_outputs(cfg.out, rep, chosen_eps, preds, data, source)
     return rep
 
 
@@ -225,114 +255,3 @@ def _candidate_of(env: NavEnv, st, vp: str, chosen: str | None, cands) -> int | 
     except (ValueError, KeyError, IndexError):
         return None
     return next((i for i, c in enumerate(cands) if c.viewpoint == first), None)
-
-
-def _png_b64(img: np.ndarray, width: int = 160) -> str:
-    from PIL import Image
-
-    im = Image.fromarray(img)
-    im = im.resize((width, max(1, round(im.height * width / im.width))))
-    buf = io.BytesIO()
-    im.save(buf, format="PNG")
-    return base64.b64encode(buf.getvalue()).decode()
-
-
-def _map_png(path: Path, data: DataDir, ep, pred: list[str]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    g = data.graph(ep.scan)
-    xy = g.positions[:, :2]
-    fig, ax = plt.subplots(figsize=(7, 6), dpi=110)
-    for a, b in g.nx_graph.edges:
-        pa, pb = xy[a], xy[b]  # nx_graph nodes are viewpoint indices
-        ax.plot([pa[0], pb[0]], [pa[1], pb[1]], color="0.85", lw=0.8, zorder=1)
-    ax.scatter(xy[:, 0], xy[:, 1], s=8, c=g.positions[:, 2], cmap="viridis", zorder=2)
-    for seq, color, lab in ((ep.path, "tab:green", "ground truth"), (pred, "tab:red", "policy")):
-        if seq:
-            pts = np.array([xy[g.index[v]] for v in seq])
-            ax.plot(
-                pts[:, 0],
-                pts[:, 1],
-                color=color,
-                lw=2.2 if color == "tab:green" else 1.6,
-                alpha=0.8,
-                label=lab,
-                zorder=3,
-            )
-    for i, v in enumerate(dict.fromkeys(pred)):
-        p = xy[g.index[v]]
-        ax.annotate(str(i), p, textcoords="offset points", xytext=(4, 4), fontsize=8, color="tab:red")
-    s, goal = xy[g.index[ep.start]], xy[g.index[ep.path[-1]]]
-    ax.scatter([s[0]], [s[1]], marker="*", s=220, c="gold", edgecolors="k", zorder=4, label="start")
-    ax.scatter(
-        [goal[0]], [goal[1]], marker="o", s=140, facecolors="none", edgecolors="tab:green", lw=2, zorder=4, label="goal"
-    )
-    ax.set_aspect("equal")
-    ax.legend(loc="best", fontsize=8)
-    ax.set_title(f"{ep.instr_id} ({ep.scan})", fontsize=10)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
-
-
-def _clauses(instruction: str) -> list[str]:
-    return [c for c in re.split(r"(?<=[.;,!?])\s+", instruction) if c]
-
-
-def _write_outputs(out: Path, rep: ReasonReport, chosen_eps, preds, data: DataDir, source) -> list[Path]:
-    """reasoning.jsonl (every step), and per episode a map PNG and a self-contained HTML page."""
-    out.mkdir(parents=True, exist_ok=True)
-    files = [out / "reasoning.jsonl"]
-    lines = "".join(json.dumps(s.__dict__) + "\n" for s in rep.steps)
-    atomic_write_bytes(files[0], lines.encode())
-    counts = Counter(s.agreement for s in rep.steps)
-    summary = {"episodes": len(rep.metrics), "steps": len(rep.steps), "agreement": rep.agreement_rate(),
-               "counts": {k: counts.get(k, 0) for k in AGREEMENTS}, "grounding": rep.grounding_rates()}  # fmt: skip
-    files.append(out / "summary.json")
-    atomic_write_bytes(files[-1], (json.dumps(summary, indent=2) + "\n").encode())
-    pred_of = {p["instr_id"]: [v for v, _, _ in p["trajectory"]] for p in preds}
-    for _, ep in chosen_eps[:20]:  # pages for the first 20 episodes (a split run writes the JSONL for all)
-        png = out / f"{ep.instr_id}_map.png"
-        _map_png(png, data, ep, pred_of[ep.instr_id])
-        page = out / f"{ep.instr_id}.html"
-        atomic_write_bytes(
-            page,
-            _page(
-                ep, [s for s in rep.steps if s.instr_id == ep.instr_id], png, source, rep.metrics.get(ep.instr_id, {})
-            ).encode(),
-        )
-        files += [png, page]
-    return files
-
-
-def _page(ep, steps: list[StepRecord], png: Path, source, metrics: dict) -> str:
-    clauses = _clauses(ep.instruction)
-    m = "  ".join(f"{k} {metrics[k]:.2f}" for k in ("TL", "NE", "SR", "SPL", "nDTW") if k in metrics)
-    parts = [f"<html><head><meta charset='utf-8'><title>{html.escape(ep.instr_id)}</title><style>"
-             "body{font-family:sans-serif;max-width:1100px;margin:auto} .c{display:inline-block;margin:3px;text-align:center;font-size:12px}"
-             " .chosen img{outline:4px solid #d62728} mark{background:#ffe08a} .agree{color:#2ca02c} .disagree{color:#d62728}"
-             "</style></head><body>",
-             f"<h2>{html.escape(ep.instr_id)}</h2><p>{m}</p>",
-             f"<img src='data:image/png;base64,{base64.b64encode(png.read_bytes()).decode()}' width=600>"]  # fmt: skip
-    for s in steps:
-        # which part of the instruction: the clause at the same fraction of the episode (a heuristic, said so)
-        at = min(len(clauses) - 1, math.floor(len(clauses) * s.step / max(len(steps), 1))) if clauses else 0
-        instr = " ".join(f"<mark>{html.escape(c)}</mark>" if i == at else html.escape(c) for i, c in enumerate(clauses))
-        ix = sorted({c["view_index"] for c in s.candidates})
-        batch = source.load(ep.scan, s.viewpoint, ix)
-        thumbs = []
-        for c in s.candidates:
-            cls = "c chosen" if s.action == f"candidate {c['index']}" else "c"
-            img = (f"<img src='data:image/png;base64,{_png_b64(batch.pixels[ix.index(c['view_index'])])}'>"
-                   if batch.pixels is not None else "<div>(features only)</div>")  # fmt: skip
-            thumbs.append(f"<div class='{cls}'>{img}<br>{c['index']}: {c['degrees']:+.0f}&deg; {c['direction']}</div>")
-        parts.append(f"<h3>step {s.step}</h3><p>{instr}</p>{''.join(thumbs)}"
-                     f"<p><b>reasoning:</b> {html.escape(s.reasoning) or '<i>(empty)</i>'}</p>"
-                     f"<p>policy: {s.action}; reasoning commits to: {s.commitment} -> "
-                     f"<span class='{s.agreement.split()[0]}'>{s.agreement}</span></p>")  # fmt: skip
-    parts.append("</body></html>")
-    return "\n".join(parts)

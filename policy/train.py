@@ -1,19 +1,17 @@
 """BC + DAgger training of the graph policy on cached latents, top to bottom: collect -> loss -> step.
 
 Each iteration (DUET / NavGPT-2 `train` with feedback "sample" and ml_weight 0.2):
-1. collect: a teacher-forcing rollout along the expert ("teacher") on one batch and an on-policy rollout with
-   sampled actions ("sample", DAgger) on the next; both label every decision with `policy.env.expert_action`
-   (the DAgger rollout with the cost `TrainConfig.expert_cost` names);
-2. loss = bc_weight * L_BC + L_DAgger, each the cross-entropy summed over steps divided by the batch size;
-   `official_loss` keeps only L_DAgger, as the official code (it assigns the loss instead of adding; its
-   teacher rollout still runs, here without gradients, so the RNG stream is the same); mode "bc" uses L_BC only;
-3. step: one backward, grad-norm clip, AdamW at the learning rate `TrainConfig.lr_at` gives the iteration.
+1. collect: a teacher-forcing rollout along the expert ("teacher") on one batch and an on-policy rollout
+   (`TrainConfig.dagger_feedback`, DAgger) on the next; both label every decision with `policy.env.expert_action`;
+2. loss = bc_weight * L_BC + L_DAgger, each the cross-entropy summed over steps divided by the batch size, by
+   replaying each rollout's decision log (`policy.replay`); `official_loss` keeps only L_DAgger, as the official
+   code (it assigns the loss instead of adding; its teacher rollout still runs, so the RNG stream is the same);
+   mode "bc" uses L_BC only;
+3. step: grad-norm clip, AdamW at the learning rate `TrainConfig.lr_at` gives the iteration.
 The first `bc_warmup` iterations (default 0, as the official run) use step 1's teacher rollout and L_BC only.
-Before them, `sap_warmup` iterations (default 0) of proxy-task pre-training: the same teacher rollout, with its
-loss pass blind to geometry (see `TrainConfig.sap_warmup`).
 With an augmentation file each iteration then repeats 1-3 on augmentation batches (1:1 mixing, as DUET's
 alternating train/aug environments). Every `eval_every` iterations: greedy evaluation of `eval_splits`,
-last/best checkpoints, one line of metrics.jsonl and learning_curve.png.
+last/best checkpoints, one line of metrics.jsonl and learning_curve.png (`policy.run_dir`).
 
 Episode order is a pure function of (seed, batch number), and the checkpoint carries the optimizer and torch
 RNG states, so `resume=True` reproduces an uninterrupted run bit for bit.
@@ -22,7 +20,6 @@ RNG states, so `resume=True` reproduces an uninterrupted run bit for bit.
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import logging
 import math
@@ -34,32 +31,30 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.r2r.annotations import Episode
-from pipeline.r2r.datadir import DataDir
 from pipeline.common.errors import InputError
 from pipeline.common.jsonio import atomic_write_bytes
 from pipeline.common.memory import HeapTrimmer
+from pipeline.r2r.annotations import Episode
+from pipeline.r2r.datadir import DataDir
+from pipeline.r2r.metrics import METRIC_KEYS
 from pipeline.store.latents import LatentStore
 from policy.checkpoint import (
     BEST,
     LAST,
     OPT,
-    check_store,
-    load_training_state,
-    read_weights,
     save_checkpoint,
     save_weights,
     write_config,
 )
-from policy.env import NavEnv
-from policy.predict import predict, score_predictions
-from pipeline.r2r.metrics import METRIC_KEYS
-from policy.model import GASAPolicy
-from policy.rollout import DecisionLog, RolloutResult, decisions_loss, rollout
 from policy.config import TrainConfig
+from policy.env import NavEnv
+from policy.model import GASAPolicy
+from policy.predict import predict, score_predictions
+from policy.replay import DecisionLog, replay_loss
+from policy.rollout import RolloutResult, rollout
+from policy.run_dir import METRICS_FILE, init_weights, new_run_dir, resume_run, write_curve
 
 log = logging.getLogger(__name__)
-METRICS_FILE, CURVE_FILE = "metrics.jsonl", "learning_curve.png"
 
 
 def batch_at(n: int, batch_size: int, k: int, seed: int, stream: int) -> list[int]:
@@ -77,29 +72,10 @@ def batch_at(n: int, batch_size: int, k: int, seed: int, stream: int) -> list[in
 
 def dagger_rollout(model: GASAPolicy, env: NavEnv, episodes: list[Episode], cfg: TrainConfig, **kw) -> RolloutResult:
     """The DAgger rollout of one iteration, as `cfg` configures it (feedback, exploration, expert mix); `kw` go to
-    `rollout` (max_steps, bf16, with_loss). One place for both `iteration_loss` and `iteration_backward`."""
-    return rollout(model, env, episodes, cfg.dagger_feedback, expl_max_ratio=cfg.expl_max_ratio,
-                   expert_mix=cfg.expert_mix, expert_cost=cfg.expert_cost, **kw)  # fmt: skip
-
-
-def iteration_loss(
-    model: GASAPolicy, env: NavEnv, batches: tuple[list[Episode], list[Episode]], cfg: TrainConfig
-) -> tuple[torch.Tensor, int]:
-    """The loss of one iteration and the number of rollout episodes it ran; `batches` = (BC batch, DAgger batch).
-    The reference objective the tests hold `iteration_backward` to; `sap_warmup` and `geometry_dropout` act in
-    `iteration_backward` (what training runs), not here."""
-    bc_eps, dagger_eps = batches
-    kw = {"max_steps": cfg.max_steps, "bf16": cfg.bf16}
-    if cfg.mode == "bc":
-        return rollout(model, env, bc_eps, "teacher", **kw).loss / len(bc_eps), len(bc_eps)
-    if cfg.official_loss:
-        with torch.no_grad():
-            rollout(model, env, bc_eps, "teacher", **kw)
-        bc = torch.zeros(())
-    else:
-        bc = rollout(model, env, bc_eps, "teacher", **kw).loss / len(bc_eps)
-    dagger = dagger_rollout(model, env, dagger_eps, cfg, **kw).loss / len(dagger_eps)
-    return cfg.bc_weight * bc + dagger, len(bc_eps) + len(dagger_eps)
+    `rollout` (max_steps, bf16, with_loss)."""
+    return rollout(
+        model, env, episodes, cfg.dagger_feedback, expl_max_ratio=cfg.expl_max_ratio, expert_mix=cfg.expert_mix, **kw
+    )
 
 
 # padded graph slots (episodes x their most decisions x (1 + most nodes)) per loss chunk, times the policy width:
@@ -116,10 +92,9 @@ def loss_chunks(log: DecisionLog, n_episodes: int, max_slots: int) -> list[tuple
     padded graph slots (at least one episode).
 
     Why slots and not a fixed episode count: the loss pass pads a chunk to its longest episode and largest map,
-    and its activations grow with that padded size. An untrained policy on R2R runs 15 decisions over maps of
-    ~60 nodes, 16x the slots of a 6-decision episode over 20 nodes; eight such episodes per chunk peaked at 7.1 GB
-    of RSS at XL width (1 GB store cache), 512 slots at 2.8 GB (512 MB cache; 2026-12-16). The budget keeps the peak
-    flat whatever the episodes; at the demo's width 256 (1,536 slots) the step time did not change measurably.
+    and its activations grow with that padded size (an untrained policy on R2R runs 15 decisions over maps of
+    ~60 nodes, 16x the slots of a 6-decision episode over 20 nodes), so a slot budget keeps the peak memory flat
+    whatever the episodes (docs/performance.md has the peaks measured).
     """
     decisions = np.zeros(n_episodes, np.int64)
     nodes = np.ones(n_episodes, np.int64)
@@ -136,16 +111,22 @@ def loss_chunks(log: DecisionLog, n_episodes: int, max_slots: int) -> list[tuple
     return out
 
 
-def iteration_backward(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episode], list[Episode]], cfg: TrainConfig,
-                       max_slots: int | None = None, mask_geometry: bool = False) -> tuple[float, int]:  # fmt: skip
-    """`iteration_loss(...).backward()` with bounded memory: collect both rollouts, then run the batched loss
-    pass over `loss_chunks`, calling backward per chunk (gradients add up to the same sum).
-    Returns the loss value and the number of rollout episodes. `max_slots` None = `loss_chunk_slots` of the width;
-    `mask_geometry`: the loss pass sees no location features (`decisions_loss`)."""
+def iteration_backward(
+    model: GASAPolicy,
+    env: NavEnv,
+    batches: tuple[list[Episode], list[Episode]],
+    cfg: TrainConfig,
+    max_slots: int | None = None,
+) -> tuple[float, int]:
+    """Backward of one iteration's loss with bounded memory: collect both rollouts (`batches` = the BC batch,
+    the DAgger batch), then replay their logs over `loss_chunks`, calling backward per chunk (the gradients add
+    up to those of the whole sum). Returns the loss value and the number of rollout episodes. `max_slots` None =
+    `loss_chunk_slots` of the width."""
     bc_eps, dagger_eps = batches
     max_slots = loss_chunk_slots(model.cfg.hidden) if max_slots is None else max_slots
     kw = {"max_steps": cfg.max_steps, "bf16": cfg.bf16, "with_loss": False}
-    terms = [(bc_eps, rollout(model, env, bc_eps, "teacher", **kw).log, 1.0 if cfg.mode == "bc" else cfg.bc_weight)]
+    bc_log = rollout(model, env, bc_eps, "teacher", **kw).log
+    terms = [(bc_eps, bc_log, 1.0 if cfg.mode == "bc" else cfg.bc_weight)]
     if cfg.mode == "bc":
         n = len(bc_eps)
     else:
@@ -156,14 +137,8 @@ def iteration_backward(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episo
         n = len(bc_eps) + len(dagger_eps)
     total = 0.0
     for eps, log, weight in terms:
-        # per episode: no geometry in the loss pass. Geometry dropout draws whole episodes from torch's RNG
-        # (checkpointed), and only when enabled, so runs without it keep their RNG stream
-        masked = np.full(len(eps), mask_geometry)
-        if not mask_geometry and cfg.geometry_dropout > 0:
-            masked = (torch.rand(len(eps)) < cfg.geometry_dropout).numpy()
         for lo, hi in loss_chunks(log, len(eps), max_slots):
-            loss = decisions_loss(model, env, eps[lo:hi], log.subset(lo, hi), cfg.bf16, mask_geometry=masked[lo:hi])
-            loss = loss * (weight / len(eps))
+            loss = replay_loss(model, env, eps[lo:hi], log.subset(lo, hi), cfg.bf16) * (weight / len(eps))
             if loss.requires_grad:
                 loss.backward()
             total += float(loss.detach())
@@ -171,13 +146,6 @@ def iteration_backward(model: GASAPolicy, env: NavEnv, batches: tuple[list[Episo
 
 
 def apply_gradients(model: GASAPolicy, opt: torch.optim.Optimizer, clip: float) -> None:
-    torch.nn.utils.clip_grad_norm_(model.parameters(), clip, foreach=True)
-    opt.step()
-
-
-def optimizer_step(model: GASAPolicy, opt: torch.optim.Optimizer, loss: torch.Tensor, clip: float) -> None:
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
     torch.nn.utils.clip_grad_norm_(model.parameters(), clip, foreach=True)
     opt.step()
 
@@ -236,113 +204,25 @@ def _evaluate(model: GASAPolicy, env: NavEnv, data: DataDir, cfg: TrainConfig) -
     out = {}
     for split in cfg.eval_splits:
         eps = data.episodes(split)[: cfg.eval_limit or None]
-        preds = predict(model, env, eps, batch_size=cfg.eval_batch_size, bf16=cfg.bf16, max_steps=cfg.max_steps,
-                        geometry_ensemble=cfg.geometry_ensemble)  # fmt: skip
+        preds = predict(model, env, eps, batch_size=cfg.eval_batch_size, bf16=cfg.bf16, max_steps=cfg.max_steps)
         out[split] = score_predictions(split, preds, eps, data).metrics
     return out
-
-
-def _write_curve(run_dir: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = [json.loads(line) for line in (run_dir / METRICS_FILE).read_text().splitlines() if line.strip()]
-    if not rows:
-        return
-    its = [r["iteration"] for r in rows]
-    fig, (ax_loss, ax_val) = plt.subplots(1, 2, figsize=(10, 4))
-    ax_loss.plot(its, [r["loss"] for r in rows], marker="o")
-    ax_loss.set(xlabel="iteration", ylabel="training loss", title="loss")
-    for split in rows[0]["splits"]:
-        for key, style in (("SR", "-"), ("SPL", "--")):
-            ax_val.plot(its, [r["splits"][split][key] for r in rows], style, marker="o", label=f"{split} {key}")
-    ax_val.set(xlabel="iteration", ylabel="%", title="validation")
-    ax_val.legend()
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
-    atomic_write_bytes(run_dir / CURVE_FILE, buf.getvalue())
 
 
 def _progress(enabled: bool, total: int, done: int):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     p = Progress(
-        TextColumn("train"), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]:.3f}"),
-        TextColumn("{task.fields[eps]:.1f} ep/s"), TimeRemainingColumn(), disable=not enabled,
-    )  # fmt: skip
+        TextColumn("train"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("loss {task.fields[loss]:.3f}"),
+        TextColumn("{task.fields[eps]:.1f} ep/s"),
+        TimeRemainingColumn(),
+        disable=not enabled,
+    )
     task = p.add_task("train", total=total, completed=done, loss=float("nan"), eps=0.0)
     return p, task
-
-
-def _resume(
-    run_dir: Path, cfg: TrainConfig, latents: LatentStore, model: GASAPolicy, opt: torch.optim.Optimizer
-) -> dict:
-    """Continue from last.opt.pt (weights, optimizer, RNG, loop); metrics lines after its iteration are dropped."""
-    tensors, meta = read_weights(run_dir / LAST)
-    check_store(run_dir / LAST, meta, latents)
-    if meta.train.replace(iterations=cfg.iterations) != cfg:
-        diff = sorted(k for k, v in cfg.to_dict().items() if meta.train.to_dict()[k] != v and k != "iterations")
-        raise InputError(
-            run_dir / LAST,
-            f"was trained with other settings ({', '.join(diff)}); resume with the same config (only iterations may grow)",
-            field="train_config",
-        )
-    if cfg.lr_schedule == "cosine" and meta.train.iterations != cfg.iterations:
-        # the cosine's horizon is the run's length: a longer run would jump back up to a rate already annealed past
-        raise InputError(
-            run_dir / LAST,
-            f"anneals its learning rate over {meta.train.iterations} iterations; resume it with the same iterations, or start a new run with init_from",
-            field="iterations",
-        )
-    state = load_training_state(run_dir)
-    it = state["iteration"]
-    if "model" not in state and it != meta.iteration:  # a training state written before it carried the weights
-        raise InputError(
-            run_dir, f"last.safetensors (iteration {meta.iteration}) and its optimizer state (iteration {it}) disagree"
-        )
-    try:
-        model.load_state_dict(state.get("model", tensors))
-        opt.load_state_dict(state["optimizer"])
-        torch.set_rng_state(state["torch_rng"])
-    except (RuntimeError, ValueError, KeyError, TypeError) as e:
-        raise InputError(
-            run_dir / OPT, f"does not fit this policy ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
-        ) from None
-    metrics = run_dir / METRICS_FILE
-    if metrics.exists():
-        keep = [ln for ln in metrics.read_text().splitlines() if ln.strip() and json.loads(ln)["iteration"] <= it]
-        atomic_write_bytes(metrics, "".join(ln + "\n" for ln in keep).encode())
-    return {**state["loop"], "iteration": it}
-
-
-def _init_weights(model: GASAPolicy, cfg: TrainConfig, latents: LatentStore) -> None:
-    """Start from another run's weights (optimizer state fresh): same store and architecture, or one clear line."""
-    path = Path(cfg.init_from)
-    tensors, meta = read_weights(path)
-    check_store(path, meta, latents)
-    mine, theirs = dataclasses.asdict(cfg.policy), dataclasses.asdict(meta.train.policy)
-    diff = sorted(k for k, v in mine.items() if theirs[k] != v and k not in ("dropout", "feat_dropout", "attention"))
-    if diff:
-        raise InputError(
-            path, f"has another policy architecture ({', '.join(diff)}); init_from needs the same one", field="policy"
-        )
-    model.load_state_dict(tensors)
-
-
-def _new_run_dir(out: Path, latents: LatentStore) -> None:
-    """Create `out` for a fresh run; refuse one inside the store (the store's files must never change)."""
-    o, s = out.resolve(), latents.path.resolve()
-    if o == s or s in o.parents:
-        raise InputError(out, f"is inside the latent store {latents.path}; choose a run directory outside it")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / METRICS_FILE).write_text("")
-    except OSError as e:
-        raise InputError(out, f"cannot write the run directory ({e.strerror or e})") from None
 
 
 def train_policy(
@@ -362,7 +242,7 @@ def train_policy(
     model = GASAPolicy(cfg.policy, latents.d_model).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     if resume and (out / OPT).exists():
-        loop = _resume(out, cfg, latents, model, opt)
+        loop = resume_run(out, cfg, latents, model, opt)
         for stale in out.glob(".*.tmp"):  # temp files of `atomic_write_bytes` in a process that was killed
             stale.unlink(missing_ok=True)
     else:  # with resume=True and no training state yet (killed before the first checkpoint): start over
@@ -371,8 +251,8 @@ def train_policy(
                 out, "already holds a training run; pass resume=True to continue it or choose a new directory"
             )
         if cfg.init_from:
-            _init_weights(model, cfg, latents)
-        _new_run_dir(out, latents)
+            init_weights(model, cfg, latents)
+        new_run_dir(out, latents)
         loop = {
             "iteration": 0,
             "best": -math.inf,
@@ -388,7 +268,7 @@ def train_policy(
     rollouts = 1 if cfg.mode == "bc" else 2
     # BC warm-up: sampled rollouts of a random policy wander for max_steps and teach it to stop late; teacher
     # forcing first gives DAgger a policy whose mistakes are worth correcting (batch numbering is unchanged)
-    warm = cfg.replace(mode="bc", official_loss=False)
+    warm = dataclasses.replace(cfg, mode="bc", official_loss=False)
     trim = HeapTrimmer()
     with bar:
         for it in range(start + 1, cfg.iterations + 1):
@@ -401,10 +281,8 @@ def train_policy(
                 ks = [(it - 1) * rollouts + r for r in range(rollouts)]
                 bs = [[pool[i] for i in batch_at(len(pool), cfg.batch_size, k, cfg.seed, stream)] for k in ks]
                 opt.zero_grad(set_to_none=True)
-                phase = warm if it <= cfg.sap_warmup + cfg.bc_warmup else cfg
-                last_loss, n = iteration_backward(
-                    model, env, (bs[0], bs[-1]), phase, mask_geometry=it <= cfg.sap_warmup
-                )
+                phase = warm if it <= cfg.bc_warmup else cfg
+                last_loss, n = iteration_backward(model, env, (bs[0], bs[-1]), phase)
                 apply_gradients(model, opt, cfg.grad_clip)
                 trim()  # the iteration's freed activations, once RSS has crept (pipeline/common/memory.py)
                 episodes += n
@@ -422,7 +300,7 @@ def train_policy(
                     save_weights(out / BEST, model, cfg, latents, it)
                 line = json.dumps({"iteration": it, "loss": mean_loss, "splits": final_metrics}) + "\n"
                 atomic_write_bytes(out / METRICS_FILE, (out / METRICS_FILE).read_bytes() + line.encode())
-                _write_curve(out)
+                write_curve(out)
                 # last: a kill before this leaves the previous training state, and resume drops the line above
                 save_checkpoint(out, model, opt, cfg, latents, it, {k: v for k, v in loop.items() if k != "iteration"})
                 log.info("iteration %d: loss %.3f, %s %s %.2f", it, mean_loss, cfg.best_split, cfg.best_metric, score)

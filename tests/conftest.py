@@ -101,8 +101,17 @@ def write_feature_world(root: Path, vision_hidden: int = 96, n_patches: int = 25
     ann = root / "annotations"
     ann.mkdir(exist_ok=True)
     texts = ["walk past the sofa and stop", "turn left at the red lamp, then wait by the door", "go up"]
-    train = [{"distance": 5.0, "scan": "zig", "path_id": k, "path": [f"v{j}" for j in range(k % 2, 4)],
-              "heading": 0.3 * k, "instructions": [f"{t} {k}" for t in texts]} for k in range(4)]  # fmt: skip
+    train = [
+        {
+            "distance": 5.0,
+            "scan": "zig",
+            "path_id": k,
+            "path": [f"v{j}" for j in range(k % 2, 4)],
+            "heading": 0.3 * k,
+            "instructions": [f"{t} {k}" for t in texts],
+        }
+        for k in range(4)
+    ]
     val = [
         {**e, "path_id": 100 + e["path_id"], "instructions": [t.upper() for t in e["instructions"]]} for e in train[:2]
     ]
@@ -147,10 +156,16 @@ def write_grid_dir(root: Path, n: int = 3) -> Path:
     ann.mkdir(parents=True, exist_ok=True)
     for split, paths in GRID_PATHS.items():
         records = [
-            {"distance": 2.0 * (len(p) - 1), "scan": "grid", "path_id": f"{split}{k}", "path": p, "heading": 0.5 * k,
-             "instructions": [f"walk {' '.join(p[1:])}", f"go to {p[-1]} now"]}
+            {
+                "distance": 2.0 * (len(p) - 1),
+                "scan": "grid",
+                "path_id": f"{split}{k}",
+                "path": p,
+                "heading": 0.5 * k,
+                "instructions": [f"walk {' '.join(p[1:])}", f"go to {p[-1]} now"],
+            }
             for k, p in enumerate(paths)
-        ]  # fmt: skip
+        ]
         (ann / f"R2R_{split}.json").write_text(json.dumps(records))
     return root
 

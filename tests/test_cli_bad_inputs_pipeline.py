@@ -51,8 +51,10 @@ class Registry:
         return register
 
     def params(self) -> list:
-        return [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=self.xfail[n])) if n in self.xfail else n
-                for n in self.cases]  # fmt: skip
+        return [
+            pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=self.xfail[n])) if n in self.xfail else n
+            for n in self.cases
+        ]
 
 
 CASES = Registry()
@@ -68,10 +70,23 @@ GT = [
     {"instr_id": "8_0", "trajectory": [["d"], ["c"]]},
 ]
 EPISODES = [
-    {"distance": 6.0, "scan": "line", "path_id": 7, "path": ["a", "b", "c", "d"], "heading": 0.0,
-     "instructions": ["walk straight to the end", "go forward six metres"]},
-    {"distance": 3.0, "scan": "line", "path_id": 8, "path": ["d", "c"], "heading": 3.14, "instructions": ["turn around"]},
-]  # fmt: skip
+    {
+        "distance": 6.0,
+        "scan": "line",
+        "path_id": 7,
+        "path": ["a", "b", "c", "d"],
+        "heading": 0.0,
+        "instructions": ["walk straight to the end", "go forward six metres"],
+    },
+    {
+        "distance": 3.0,
+        "scan": "line",
+        "path_id": 8,
+        "path": ["d", "c"],
+        "heading": 3.14,
+        "instructions": ["turn around"],
+    },
+]
 
 
 def _line(root: Path) -> Path:
@@ -115,11 +130,35 @@ def _evaluate(root: Path, data: Path, bad: str, keyword: str, preds=GT, split: s
     return Case(args, bad, keyword, out)
 
 
-def _extract(root: Path, backbone: Path, bad: str, keyword: str, *, images: str | None = None, split: str = "train",
-             extra: tuple[str, ...] = (), pending_ok: bool = False, store: Path | None = None) -> Case:  # fmt: skip
+def _extract(
+    root: Path,
+    backbone: Path,
+    bad: str,
+    keyword: str,
+    *,
+    images: str | None = None,
+    split: str = "train",
+    extra: tuple[str, ...] = (),
+    pending_ok: bool = False,
+    store: Path | None = None,
+) -> Case:
     store = store or root / "out" / "latents.zarr"
-    args = ["extract", "--split", split, "--data-dir", str(root), "--store", str(store),
-            "--images", images or str(root / "feats.h5"), "--backbone-path", str(backbone), "--dtype", "fp32", *extra]  # fmt: skip
+    args = [
+        "extract",
+        "--split",
+        split,
+        "--data-dir",
+        str(root),
+        "--store",
+        str(store),
+        "--images",
+        images or str(root / "feats.h5"),
+        "--backbone-path",
+        str(backbone),
+        "--set",
+        "dtype=fp32",
+        *extra,
+    ]
     return Case(args, bad, keyword, store, store if pending_ok else None)
 
 
@@ -314,13 +353,6 @@ def _(root, bb):
     return _evaluate(root, data, "preds.json", "invalid JSON", preds=p)
 
 
-@case("pred_geometry_ensemble")
-def _(root, bb):
-    c = _evaluate(root, _line(root), "--geometry-ensemble", "needs --checkpoint")
-    c.args.append("--geometry-ensemble")
-    return c
-
-
 @case("pred_file_missing")
 def _(root, bb):
     return _evaluate(root, _line(root), "nothere.json", "not found", preds=root / "nothere.json")
@@ -393,25 +425,25 @@ def _(root, bb):
 @case("cli_batch_size_zero")
 def _(root, bb):
     write_feature_world(root)
-    return _extract(root, bb, "--batch-size", "positive", extra=("--batch-size", "0"))
+    return _extract(root, bb, "--set batch_size", "positive int, got 0", extra=("--set", "batch_size=0"))
 
 
 @case("cli_batch_size_negative")
 def _(root, bb):
     write_feature_world(root)
-    return _extract(root, bb, "--batch-size", "positive", extra=("--batch-size", "-4"))
+    return _extract(root, bb, "--set batch_size", "positive int, got -4", extra=("--set", "batch_size=-4"))
 
 
 @case("cli_workers_negative")
 def _(root, bb):
     write_feature_world(root)
-    return _extract(root, bb, "--workers", ">= 0", extra=("--workers", "-1"))
+    return _extract(root, bb, "--set workers", ">= 0", extra=("--set", "workers=-1"))
 
 
 @case("cli_dtype_unknown")
 def _(root, bb):
     write_feature_world(root)
-    return _extract(root, bb, "--dtype", "bf16, fp32", extra=("--dtype", "fp8"))
+    return _extract(root, bb, "--set dtype", "bf16, fp32", extra=("--set", "dtype=fp8"))
 
 
 @case("cli_align_weight_negative")
@@ -429,8 +461,12 @@ def _(root, bb):
 @case("cli_demo_size_unknown")
 def _(root, bb):
     out = root / "out" / "demo"
-    return Case(["demo", "--world", str(out / "world"), "--run", str(out / "run"), "--size", "huge"], "--size",
-                "default, tiny, large", out)  # fmt: skip
+    return Case(
+        ["demo", "--world", str(out / "world"), "--run", str(out / "run"), "--size", "huge"],
+        "--size",
+        "default, tiny, large",
+        out,
+    )
 
 
 # ---------------------------------------------------------------- stores (navgpt2 extract)
@@ -458,8 +494,14 @@ def _(root, bb):
 def _(root, bb):
     """Extending an fp32 store with --dtype bf16."""
     shutil.copytree(_fp32_world(bb), root, dirs_exist_ok=True)
-    c = _extract(root, bb, "latents.zarr", "another compute_dtype", store=root / "store" / "latents.zarr",
-                 extra=("--dtype", "bf16"))  # fmt: skip
+    c = _extract(
+        root,
+        bb,
+        "latents.zarr",
+        "another compute_dtype",
+        store=root / "store" / "latents.zarr",
+        extra=("--set", "dtype=bf16"),
+    )
     return c._replace(output=root / "store" / "nothing-written")
 
 

@@ -35,8 +35,15 @@ TINY_POLICY = {
     "dropout": 0.0,
     "feat_dropout": 0.0,
 }
-TINY = {"iterations": 2, "batch_size": 2, "lr": 1e-3, "eval_every": 2, "eval_limit": 2, "eval_batch_size": 4,
-        "policy": TINY_POLICY}  # fmt: skip
+TINY = {
+    "iterations": 2,
+    "batch_size": 2,
+    "lr": 1e-3,
+    "eval_every": 2,
+    "eval_limit": 2,
+    "eval_batch_size": 4,
+    "policy": TINY_POLICY,
+}
 
 CASES = Registry()
 case = CASES.case
@@ -51,14 +58,14 @@ _BASE: dict[str, Path] = {}
 def _base() -> Path:
     """data/ (grid world), store/ (d=16), preset.json (TINY) and run/ (trained on store/), built once."""
     if "root" not in _BASE:
+        from policy.config import load_train_config
         from policy.train import train_policy
-        from policy.config import TrainConfig
 
         root = Path(tempfile.mkdtemp(prefix="navgpt2-policy-bad-"))
         write_grid_dir(root / "data")
         write_random_store(root / "store", root / "data", SPLITS, d_model=16, seed=0)
         (root / "preset.json").write_text(json.dumps(TINY))
-        cfg = TrainConfig.from_json(root / "preset.json")
+        cfg = load_train_config(root / "preset.json")
         train_policy(cfg, root / "store", root / "data", root / "run", progress=False)
         _BASE["root"] = root
     return _BASE["root"]
@@ -71,28 +78,76 @@ def _world(root: Path, run: bool = False) -> None:
         shutil.copytree(src, root / name) if src.is_dir() else shutil.copy2(src, root / name)
 
 
-def _train(root: Path, bad: str, keyword: str, *extra: str, store: str = "store", out: Path | None = None,
-           preset: Path | None = None) -> Case:  # fmt: skip
+def _train(
+    root: Path,
+    bad: str,
+    keyword: str,
+    *extra: str,
+    store: str = "store",
+    out: Path | None = None,
+    preset: Path | None = None,
+) -> Case:
     _world(root)
     out = out or root / "out" / "run"
-    args = ["train-policy", "--store", str(root / store), "--data-dir", str(root / "data"), "--out", str(out),
-            "--preset", str(preset or root / "preset.json"), *extra]  # fmt: skip
+    args = [
+        "train-policy",
+        "--store",
+        str(root / store),
+        "--data-dir",
+        str(root / "data"),
+        "--out",
+        str(out),
+        "--preset",
+        str(preset or root / "preset.json"),
+        *extra,
+    ]
     return Case(args, bad, keyword, out)
 
 
 def _resume(root: Path, bad: str, keyword: str, *extra: str) -> Case:
     _world(root, run=True)
-    args = ["train-policy", "--store", str(root / "store"), "--data-dir", str(root / "data"), "--out",
-            str(root / "run"), "--preset", str(root / "preset.json"), "--iterations", "4", "--resume", *extra]  # fmt: skip
+    args = [
+        "train-policy",
+        "--store",
+        str(root / "store"),
+        "--data-dir",
+        str(root / "data"),
+        "--out",
+        str(root / "run"),
+        "--preset",
+        str(root / "preset.json"),
+        "--iterations",
+        "4",
+        "--resume",
+        *extra,
+    ]
     return Case(args, bad, keyword, root / "run" / "nothing-written")
 
 
-def _eval(root: Path, bad: str, keyword: str, *, store: str = "store", split: str = "val_unseen",
-          checkpoint: str = "best.safetensors") -> Case:  # fmt: skip
+def _eval(
+    root: Path,
+    bad: str,
+    keyword: str,
+    *,
+    store: str = "store",
+    split: str = "val_unseen",
+    checkpoint: str = "best.safetensors",
+) -> Case:
     _world(root, run=True)
     out = root / "out" / "metrics.json"
-    args = ["evaluate", "--checkpoint", str(root / "run" / checkpoint), "--store", str(root / store), "--data-dir",
-            str(root / "data"), "--split", split, "--output", str(out)]  # fmt: skip
+    args = [
+        "evaluate",
+        "--checkpoint",
+        str(root / "run" / checkpoint),
+        "--store",
+        str(root / store),
+        "--data-dir",
+        str(root / "data"),
+        "--split",
+        split,
+        "--output",
+        str(out),
+    ]
     return Case(args, bad, keyword, out)
 
 
@@ -127,97 +182,81 @@ def _(root, request):
 
 @case("train_batch_size_zero")
 def _(root, request):
-    return _train(root, "batch_size", "positive int, got 0", "--batch-size", "0")
+    return _train(root, "batch_size", "positive int, got 0", "--set", "batch_size=0")
 
 
 @case("train_batch_size_negative")
 def _(root, request):
-    return _train(root, "batch_size", "positive int, got -3", "--batch-size", "-3")
+    return _train(root, "batch_size", "positive int, got -3", "--set", "batch_size=-3")
 
 
 @case("train_eval_every_zero")
 def _(root, request):
-    return _train(root, "eval_every", "positive int, got 0", "--eval-every", "0")
+    return _train(root, "eval_every", "positive int, got 0", "--set", "eval_every=0")
 
 
 @case("train_lr_zero")
 def _(root, request):
-    return _train(root, "lr", "positive number, got 0", "--lr", "0")
+    return _train(root, "--set lr", "positive number, got 0", "--set", "lr=0")
 
 
 @case("train_bc_weight_negative")
 def _(root, request):
-    return _train(root, "bc_weight", "non-negative number, got -0.5", "--bc-weight", "-0.5")
-
-
-@case("train_sap_warmup_blind")
-def _(root, request):
-    return _train(root, "sap_warmup", "needs view latents", "--sap-warmup", "1", "--blind")
-
-
-@case("train_sap_warmup_negative")
-def _(root, request):
-    return _train(root, "sap_warmup", "int >= 0, got -1", "--sap-warmup", "-1")
+    return _train(root, "bc_weight", "non-negative number, got -0.5", "--set", "bc_weight=-0.5")
 
 
 @case("train_match_bins_negative")
 def _(root, request):
-    return _train(root, "match_bins", "int >= 0, got -1", "--match-bins", "-1")
+    return _train(root, "match_bins", "int >= 0, got -1", "--set", "policy.match_bins=-1")
 
 
 @case("train_match_only_without_bins")
 def _(root, request):
-    return _train(root, "match_only", "needs match_bins > 0", "--match-only")
+    return _train(root, "match_only", "needs match_bins > 0", "--set", "policy.match_only=true")
 
 
 @case("train_match_window_without_bins")
 def _(root, request):
-    return _train(root, "match_window", "match_window=3 needs match_bins > 0", "--match-window", "3")
+    return _train(root, "match_window", "match_window=3 needs match_bins > 0", "--set", "policy.match_window=3")
 
 
 @case("train_match_window_zero")
 def _(root, request):
-    return _train(root, "match_window", "positive int, got 0", "--match-bins", "4", "--match-window", "0")
+    return _train(
+        root, "match_window", "positive int, got 0", "--set", "policy.match_bins=4", "--set", "policy.match_window=0"
+    )
 
 
 @case("train_lr_schedule_unknown")
 def _(root, request):
-    return _train(root, "lr_schedule", "constant, cosine, got 'linear'", "--lr-schedule", "linear")
+    return _train(root, "lr_schedule", "constant, cosine, got 'linear'", "--set", "lr_schedule=linear")
 
 
 @case("train_expert_mix_above_one")
 def _(root, request):
-    return _train(root, "expert_mix", "a probability in .0, 1., got 1.5", "--expert-mix", "1.5")
-
-
-@case("train_expert_cost_unknown")
-def _(root, request):
-    return _train(root, "expert_cost", "full, walked, got 'euclid'", "--expert-cost", "euclid")
+    return _train(root, "expert_mix", "a probability in .0, 1., got 1.5", "--set", "expert_mix=1.5")
 
 
 @case("train_lr_final_above_lr")
 def _(root, request):
-    return _train(root, "lr_final", "at most lr", "--lr-schedule", "cosine", "--lr-final", "1")
-
-
-@case("train_geometry_dropout_out_of_range")
-def _(root, request):
-    return _train(root, "geometry_dropout", r"probability in \[0, 1\), got 1.0", "--geometry-dropout", "1")
+    return _train(root, "lr_final", "at most lr", "--set", "lr_schedule=cosine", "--set", "lr_final=1")
 
 
 @case("train_fraction_out_of_range")
 def _(root, request):
-    return _train(root, "train_fraction", r"fraction in \(0, 1\]", "--train-fraction", "1.5")
+    return _train(root, "train_fraction", r"fraction in \(0, 1\]", "--set", "train_fraction=1.5")
 
 
 @case("train_mode_unknown")
 def _(root, request):
-    return _train(root, "mode", "expected one of bc\\+dagger, bc, got 'rl'", "--mode", "rl")
+    return _train(root, "mode", "expected one of bc\\+dagger, bc, got 'rl'", "--set", "mode=rl")
 
 
 @case("train_ablation_unknown")
 def _(root, request):
-    return _train(root, "ablation", "must be one of .*got 'half'", "--ablation", "half")
+    return _train(
+        root, "policy.ablation", "expected one of full, no-policy, got 'half'", "--set", "policy.ablation=half"
+    )
 
 
 @case("train_aug_file_missing")
@@ -232,7 +271,9 @@ def _(root, request):
 def _(root, request):
     preset = root / "typo.json"
     preset.write_text(json.dumps({**TINY, "learning_rate": 0.1}))
-    return _train(root, "typo.json", r"unknown field\(s\) \['learning_rate'\]", preset=preset)
+    return _train(
+        root, "typo.json", r"field 'learning_rate': unknown field \(TrainConfig has: iterations, ", preset=preset
+    )
 
 
 @case("preset_not_json")
@@ -258,16 +299,88 @@ def _(root, request):
 
 @case("preset_not_a_bool")
 def _(root, request):
-    preset = root / "ensemble.json"
-    preset.write_text(json.dumps({**TINY, "geometry_ensemble": "yes"}))
-    return _train(root, "ensemble.json", "field 'geometry_ensemble'.*true or false, got 'yes'", preset=preset)
+    preset = root / "blind.json"
+    preset.write_text(json.dumps({**TINY, "blind": "yes"}))
+    return _train(root, "blind.json", "field 'blind'.*true or false, got 'yes'", preset=preset)
 
 
 @case("preset_bad_policy")
 def _(root, request):
     preset = root / "heads.json"
     preset.write_text(json.dumps({**TINY, "policy": {**TINY_POLICY, "heads": 5}}))
-    return _train(root, "heads.json", "field 'policy'.*not a multiple of heads=5", preset=preset)
+    return _train(root, "heads.json", "field 'policy.heads'.*not a multiple of heads=5", preset=preset)
+
+
+@case("preset_unknown_policy_key")
+def _(root, request):
+    preset = root / "typo.json"
+    preset.write_text(json.dumps({**TINY, "policy": {**TINY_POLICY, "match_binz": 8}}))
+    return _train(
+        root, "typo.json", r"field 'policy.match_binz': unknown field \(PolicyConfig has: hidden, ", preset=preset
+    )
+
+
+@case("preset_unknown_name")
+def _(root, request):
+    return _train(root, "train_nosuch.json", "no preset 'nosuch' .presets: demo, demo_dagger", preset="nosuch")
+
+
+@case("preset_base_missing")
+def _(root, request):
+    preset = root / "child.json"
+    preset.write_text(json.dumps({"base": "nothere.json", "iterations": 2}))
+    return _train(root, "nothere.json", "file not found", preset=preset)
+
+
+@case("preset_base_cycle")
+def _(root, request):
+    (root / "a.json").write_text(json.dumps({"base": "b.json"}))
+    (root / "b.json").write_text(json.dumps({"base": "a.json"}))
+    return _train(root, "a.json", "field 'base': its bases form a cycle", preset=root / "a.json")
+
+
+@case("preset_diff_error_names_the_file_that_set_it")
+def _(root, request):
+    (root / "child.json").write_text(json.dumps({"base": "preset.json", "lr": -1}))
+    return _train(root, "child.json", "field 'lr'.*positive number, got -1", preset=root / "child.json")
+
+
+@case("set_unknown_field")
+def _(root, request):
+    return _train(
+        root,
+        "--set policy.match_binz",
+        r"unknown field \(PolicyConfig has: hidden, heads",
+        "--set",
+        "policy.match_binz=8",
+    )
+
+
+@case("set_unknown_top_level_field")
+def _(root, request):
+    return _train(
+        root, "--set learning_rate", r"unknown field \(TrainConfig has: iterations", "--set", "learning_rate=1"
+    )
+
+
+@case("set_bad_int")
+def _(root, request):
+    return _train(root, "--set policy.match_bins", "expected an int, got 'eight'", "--set", "policy.match_bins=eight")
+
+
+@case("set_bad_bool")
+def _(root, request):
+    return _train(root, "--set blind", "expected true or false, got 'maybe'", "--set", "blind=maybe")
+
+
+@case("set_without_equals")
+def _(root, request):
+    return _train(root, "--set lr", "expected key=value", "--set", "lr")
+
+
+@case("set_a_group")
+def _(root, request):
+    return _train(root, "--set policy", "is a group of fields", "--set", "policy=1")
 
 
 @case("preset_missing")
@@ -313,7 +426,7 @@ def _(root, request):
 
 @case("resume_with_other_config")
 def _(root, request):
-    return _resume(root, "last.safetensors", r"other settings \(lr\)", "--lr", "0.1")
+    return _resume(root, "last.safetensors", r"other settings \(lr\)", "--set", "lr=0.1")
 
 
 @case("resume_with_other_store")
@@ -421,8 +534,19 @@ def _(root, request):
 def _(root, request):
     _world(root, run=True)
     out = root / "out" / "reason"
-    args = ["reason", "--episode", "nosuch_0", "--checkpoint", str(root / "run" / "best.safetensors"), "--store",
-            str(root / "store"), "--data-dir", str(root / "data"), "--out", str(out)]  # fmt: skip
+    args = [
+        "reason",
+        "--episode",
+        "nosuch_0",
+        "--checkpoint",
+        str(root / "run" / "best.safetensors"),
+        "--store",
+        str(root / "store"),
+        "--data-dir",
+        str(root / "data"),
+        "--out",
+        str(out),
+    ]
     return Case(args, "store", "episode nosuch_0 is in none of the store's splits", out)
 
 
@@ -433,8 +557,21 @@ def _(root, request):
 def _extract(root: Path, request, store: Path) -> Case:
     bb = request.getfixturevalue("tiny_backbone")
     write_feature_world(root)
-    args = ["extract", "--split", "train", "--data-dir", str(root), "--store", str(store), "--images",
-            str(root / "feats.h5"), "--backbone-path", str(bb), "--dtype", "fp32"]  # fmt: skip
+    args = [
+        "extract",
+        "--split",
+        "train",
+        "--data-dir",
+        str(root),
+        "--store",
+        str(store),
+        "--images",
+        str(root / "feats.h5"),
+        "--backbone-path",
+        str(bb),
+        "--set",
+        "dtype=fp32",
+    ]
     return Case(args, store.parent.name, "(?i)not a directory|permission|cannot", store)
 
 

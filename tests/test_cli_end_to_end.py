@@ -11,8 +11,23 @@ from typer.testing import CliRunner
 
 from cli import app
 
-TINY_POLICY = {"iterations": 4, "batch_size": 4, "lr": 1e-3, "eval_every": 2, "eval_batch_size": 8, "eval_limit": 8,
-               "policy": {"hidden": 32, "heads": 2, "ffn": 64, "pano_layers": 1, "graph_layers": 2, "dropout": 0.0, "feat_dropout": 0.0}}  # fmt: skip
+TINY_POLICY = {
+    "iterations": 4,
+    "batch_size": 4,
+    "lr": 1e-3,
+    "eval_every": 2,
+    "eval_batch_size": 8,
+    "eval_limit": 8,
+    "policy": {
+        "hidden": 32,
+        "heads": 2,
+        "ffn": 64,
+        "pano_layers": 1,
+        "graph_layers": 2,
+        "dropout": 0.0,
+        "feat_dropout": 0.0,
+    },
+}
 
 
 def _ok(*args: str) -> str:
@@ -27,8 +42,17 @@ def pipeline_run(tmp_path_factory, tiny_backbone) -> dict[str, Path]:
     world, store, run = root / "world", root / "latents.zarr", root / "run"
     _ok("demo-world", "--out", str(world), "--size", "tiny")
     for split in ("val_unseen", "val_seen", "train"):
-        _ok("extract", "--split", split, "--data-dir", str(world), "--store", str(store),
-            "--backbone-path", str(tiny_backbone))  # fmt: skip
+        _ok(
+            "extract",
+            "--split",
+            split,
+            "--data-dir",
+            str(world),
+            "--store",
+            str(store),
+            "--backbone-path",
+            str(tiny_backbone),
+        )
     preset = root / "preset.json"
     preset.write_text(json.dumps(TINY_POLICY))
     out = _ok(
@@ -49,8 +73,19 @@ def test_training_writes_checkpoints_metrics_and_curve(pipeline_run):
 
 def test_evaluate_checkpoint_writes_leaderboard_predictions(pipeline_run):
     run, world = pipeline_run["run"], pipeline_run["world"]
-    out = _ok("evaluate", "--checkpoint", str(run / "best.safetensors"), "--store", str(pipeline_run["store"]),
-              "--data-dir", str(world), "--split", "val_unseen", "--output", str(run / "m.json"))  # fmt: skip
+    out = _ok(
+        "evaluate",
+        "--checkpoint",
+        str(run / "best.safetensors"),
+        "--store",
+        str(pipeline_run["store"]),
+        "--data-dir",
+        str(world),
+        "--split",
+        "val_unseen",
+        "--output",
+        str(run / "m.json"),
+    )
     preds = json.loads((run / "val_unseen_predictions.json").read_text())
     episodes = json.loads((world / "annotations" / "R2R_val_unseen.json").read_text())
     assert len(preds) == sum(len(e["instructions"]) for e in episodes)
@@ -58,8 +93,17 @@ def test_evaluate_checkpoint_writes_leaderboard_predictions(pipeline_run):
     metrics = json.loads((run / "m.json").read_text())["metrics"]
     assert 0.0 <= metrics["SR"] <= 100.0 and "SR" in out
     # the same predictions scored by the predictions path give the same numbers
-    _ok("evaluate", "--predictions", str(run / "val_unseen_predictions.json"), "--data-dir", str(world),
-        "--split", "val_unseen", "--output", str(run / "m2.json"))  # fmt: skip
+    _ok(
+        "evaluate",
+        "--predictions",
+        str(run / "val_unseen_predictions.json"),
+        "--data-dir",
+        str(world),
+        "--split",
+        "val_unseen",
+        "--output",
+        str(run / "m2.json"),
+    )
     assert json.loads((run / "m2.json").read_text())["metrics"] == metrics
 
 
@@ -67,10 +111,25 @@ def test_reason_explains_every_step_and_writes_the_page(pipeline_run, tmp_path):
     world = pipeline_run["world"]
     ep = json.loads((world / "annotations" / "R2R_val_unseen.json").read_text())[0]
     iid = f"{ep['path_id']}_0"
-    out = _ok("reason", "--episode", iid, "--checkpoint", str(pipeline_run["run"] / "best.safetensors"),
-              "--store", str(pipeline_run["store"]), "--data-dir", str(world),
-              "--backbone-path", str(pipeline_run["backbone"]), "--num-beams", "1", "--max-new-tokens", "4",
-              "--out", str(tmp_path))  # fmt: skip
+    out = _ok(
+        "reason",
+        "--episode",
+        iid,
+        "--checkpoint",
+        str(pipeline_run["run"] / "best.safetensors"),
+        "--store",
+        str(pipeline_run["store"]),
+        "--data-dir",
+        str(world),
+        "--backbone-path",
+        str(pipeline_run["backbone"]),
+        "--set",
+        "num_beams=1",
+        "--set",
+        "max_new_tokens=4",
+        "--out",
+        str(tmp_path),
+    )
     steps = [json.loads(x) for x in (tmp_path / "reasoning.jsonl").read_text().splitlines()]
     assert steps and all(s["instr_id"] == iid for s in steps)
     assert [s["step"] for s in steps] == list(range(len(steps)))

@@ -67,3 +67,30 @@ def check_number(
         ok = (low < value if low_open else low <= value) and (value < high if high_open else value <= high)
     if not ok:
         raise InputError(where, f"expected {expected}, got {value!r}", field=field)
+
+
+def error_line(e: InputError | OSError) -> str:
+    """The one line a command prints for a bad input or an OS error: `<file>: <what>`."""
+    if isinstance(e, InputError):
+        return str(e)
+    return f"{e.filename or 'output'}: {e.strerror or e}"
+
+
+def command_boundary(fn):
+    """Run a command with INFO logging on stderr; an InputError or OS error (unwritable dir, full disk) becomes
+    `error: <file>: <what>` on stderr and exit code 2, never a traceback. The writes before it were atomic, so
+    nothing is half-written."""
+    import functools
+    import logging
+    import sys
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+        try:
+            return fn(*args, **kwargs)
+        except (InputError, OSError) as e:
+            print(f"error: {error_line(e)}", file=sys.stderr)
+            raise SystemExit(2) from None
+
+    return run

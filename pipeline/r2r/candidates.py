@@ -132,3 +132,22 @@ def relative_heading(heading_rad: float, agent_heading_rad: float) -> float:
     elif d > math.pi:
         d -= 2 * math.pi
     return d
+
+
+def write_scan_candidates(data_dir, scan: str, output) -> str:
+    """`navgpt2 candidates`: every included viewpoint's candidates of `scan` as JSON; returns the summary line."""
+    from pipeline.common.errors import InputError
+    from pipeline.common.jsonio import atomic_write_json
+    from pipeline.r2r.datadir import DataDir
+
+    data = DataDir(data_dir)
+    if not data.has_scan(scan):
+        raise InputError(data.connectivity_path(scan), f"unknown scan {scan!r}")
+    cands = scan_candidates(data.graph(scan))
+    fields = ("viewpoint", "view_index", "heading_rad", "elevation_rad", "distance_m")
+    names = ("viewpoint", "view_index", "heading", "elevation", "distance")
+    rows = {
+        vp: [{n: getattr(c, f) for n, f in zip(names, fields, strict=True)} for c in cs] for vp, cs in cands.items()
+    }
+    atomic_write_json(output, rows)
+    return f"{scan}: {len(cands)} viewpoints, {sum(map(len, cands.values()))} candidates -> {output}"

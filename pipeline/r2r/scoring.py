@@ -52,3 +52,19 @@ def format_table(report: Report) -> str:
     head = f"{'split':<12}{'episodes':>9}" + "".join(f"{k:>8}" for k in METRIC_KEYS)
     row = f"{report.split:<12}{report.episodes:>9}" + "".join(f"{report.metrics[k]:>8.2f}" for k in METRIC_KEYS)
     return head + "\n" + row
+
+
+def evaluate_predictions_job(predictions, data_dir, split: str, output=None, allow_partial: bool = False) -> str:
+    """`navgpt2 evaluate --predictions`: score a predictions file; write the metrics JSON to `output` if given;
+    returns the table (and how many episodes had no prediction, with `allow_partial`)."""
+    from pipeline.common.jsonio import atomic_write_json
+    from pipeline.r2r.predictions import read_predictions
+
+    data = DataDir(data_dir)
+    episodes = data.episodes(split)
+    trajs, missing = read_predictions(predictions, episodes, data.graph, allow_partial=allow_partial)
+    report = score_trajectories(split, trajs, episodes, data, missing)
+    if output is not None:
+        atomic_write_json(output, report.to_json())
+    text = format_table(report)
+    return text + (f"\n{len(missing)} episodes had no prediction and were not scored" if missing else "")

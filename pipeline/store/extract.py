@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from pipeline.common.errors import InputError
+from pipeline.common.errors import InputError, check_int
 from pipeline.common.jsonio import atomic_write_json, read_json
 from pipeline.common.precision import default_compute_dtype
 from pipeline.r2r.candidates import viewpoint_candidates
@@ -45,6 +45,7 @@ log = logging.getLogger(__name__)
 PENDING_FILE = "_pending.json"
 KEY_CHUNK = 1 << 16
 DTYPES = ("auto", "bf16", "fp32")
+WHERE = "extract config"  # what an InputError names; `pipeline.common.config.load` names the option
 
 
 @dataclass(frozen=True)
@@ -66,14 +67,13 @@ class ExtractConfig:
     query_text: str = VIEW_QUERY  # fixed Q-former text input for view latents
 
     def __post_init__(self) -> None:
-        if self.workers < 0:
-            raise InputError("--workers", f"expected >= 0, got {self.workers}")
-        if self.batch_size <= 0:
-            raise InputError("--batch-size", f"expected a positive number, got {self.batch_size}")
-        if self.dtype not in DTYPES:
-            raise InputError("--dtype", f"expected one of {', '.join(DTYPES)}, got {self.dtype!r}")
-        if self.device not in ("cpu", "cuda"):
-            raise InputError("--device", f"expected cpu or cuda, got {self.device!r}")
+        check_int(self.workers, WHERE, "workers", 0)
+        check_int(self.batch_size, WHERE, "batch_size", 1)
+        for name, allowed in (("dtype", DTYPES), ("device", ("cpu", "cuda"))):
+            if getattr(self, name) not in allowed:
+                raise InputError(
+                    WHERE, f"expected one of {', '.join(allowed)}, got {getattr(self, name)!r}", field=name
+                )
 
 
 class Unit(NamedTuple):

@@ -26,23 +26,21 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
-from pipeline.vlm import prompts
-from pipeline.r2r.datadir import DataDir
 from pipeline.common.errors import InputError, check_bool, check_int, check_number
-from pipeline.common.jsonio import read_json
-from pipeline.r2r.navgpt_instruct import Stage1Record, read_stage1_records
 from pipeline.common.precision import bf16_is_fast
+from pipeline.r2r.datadir import DataDir
+from pipeline.r2r.navgpt_instruct import Stage1Record, read_stage1_records
 from pipeline.tuning.optim import param_groups, warmup_cosine_lr
+from pipeline.vlm import prompts
 
 log = logging.getLogger(__name__)
 TRAIN_FILES = ("NavGPT_train_v1.json", "NavGPT_train.json")  # released name first, then the demo world's
 VAL_FILES = ("NavGPT_val_v1.json", "NavGPT_val.json")
-WHERE = "tune config"  # what an InputError names; `from_json` re-names it after the preset file
+WHERE = "tune config"  # what an InputError names; `pipeline.common.config.load` names the file or --set
 
 
 @dataclass(frozen=True)
@@ -57,10 +55,10 @@ class Stage1Config:
     train_limit: int = 0  # records of the train file used (0 = all; by seed)
     val_limit: int = 0  # validation records generated per epoch (0 = all)
     val_beams: int = 1  # greedy validation decoding (official evaluates with its generation defaults)
-    val_max_new_tokens: int = 256
+    val_max_new_tokens: int = 256  # validation generation length (official generation default)
     val_repetition_penalty: float = 1.5  # official generation default; a 1k-token BPE (tiny) reads better at 1.0
     grounding_weight: float = 1.0  # selection score = BLEU-4 + weight * decision grounding (%), when available
-    seed: int = 0
+    seed: int = 0  # seeds the train_limit sample and torch's RNG
     bf16: bool = field(default_factory=bf16_is_fast)  # autocast where bf16 is native (pipeline.common.precision)
 
     def __post_init__(self) -> None:
@@ -78,21 +76,6 @@ class Stage1Config:
         for name in ("warmup_start_lr", "weight_decay", "grounding_weight", "val_repetition_penalty"):
             check_number(getattr(self, name), WHERE, name, "a non-negative number")
         check_bool(self.bf16, WHERE, "bf16")
-
-    @classmethod
-    def from_json(cls, path: str | Path, **overrides: Any) -> Stage1Config:
-        data = read_json(path)
-        known = {f.name for f in dataclasses.fields(cls)}
-        if not isinstance(data, dict) or set(data) - known:
-            bad = sorted(set(data) - known) if isinstance(data, dict) else "not an object"
-            raise InputError(path, f"expected an object of Stage1Config fields; unknown: {bad}")
-        data.update({k: v for k, v in overrides.items() if v is not None})
-        try:
-            return cls(**data)
-        except InputError as e:  # __post_init__ names WHERE; name the file instead
-            if e.path != WHERE:  # another input (e.g. the NAVGPT2_BF16 of a default): keep its name
-                raise
-            raise InputError(path, e.what, field=e.field) from None
 
 
 def find_records_file(data_dir: Path, names: tuple[str, ...]) -> Path:
@@ -141,8 +124,9 @@ def batch_loss(vlm, recs: list[Stage1Record], feats: ViewFeatures) -> torch.Tens
     return vlm.lm_loss(ps, tokens, [r.thought for r in recs])
 
 
-def generate(vlm, recs: list[Stage1Record], feats: ViewFeatures, beams: int, max_new: int, penalty: float = 1.5,
-             batch: int = 16) -> list[str]:  # fmt: skip
+def generate(
+    vlm, recs: list[Stage1Record], feats: ViewFeatures, beams: int, max_new: int, penalty: float = 1.5, batch: int = 16
+) -> list[str]:
     out = []
     for i in range(0, len(recs), batch):
         chunk = recs[i : i + batch]
@@ -195,12 +179,15 @@ def grounding_scores(
         for r, text, t in zip(recs, texts, targets, strict=True)
         if t
     ]
-    return {"decision": 100 * float(np.mean([h.decision for h in hits])),
-            "anywhere": 100 * float(np.mean([h.anywhere for h in hits])), "steps": len(hits)}  # fmt: skip
+    return {
+        "decision": 100 * float(np.mean([h.decision for h in hits])),
+        "anywhere": 100 * float(np.mean([h.anywhere for h in hits])),
+        "steps": len(hits),
+    }
 
 
 def _trainable(model) -> list[tuple[str, torch.nn.Parameter]]:
-    from pipeline.vlm.backbone import STAGE1_PREFIXES
+    from pipeline.vlm.backbone_dir import STAGE1_PREFIXES
 
     return [(n, p) for n, p in model.named_parameters() if n.startswith(STAGE1_PREFIXES)]
 
@@ -209,7 +196,8 @@ def _write_output(out_dir: Path, vlm, base_dir: Path, manifest: dict) -> None:
     """base reference + tuned tensors + manifest, written to a temp dir and renamed (never half a backbone)."""
     from safetensors.torch import save_file
 
-    from pipeline.vlm.backbone import STAGE1_FILE, STAGE1_WEIGHTS, weights_digest
+    from pipeline.store.provenance import STAGE1_FILE
+    from pipeline.vlm.backbone_dir import STAGE1_WEIGHTS, weights_digest
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}."))
@@ -235,11 +223,18 @@ def _write_output(out_dir: Path, vlm, base_dir: Path, manifest: dict) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def tune_qformer(cfg: Stage1Config, data_dir: str | Path, backbone: str, out_dir: str | Path, images: str = "demo",
-                 backbone_path: str | Path | None = None, echo=print) -> dict:  # fmt: skip
+def tune_qformer(
+    cfg: Stage1Config,
+    data_dir: str | Path,
+    backbone: str,
+    out_dir: str | Path,
+    images: str = "demo",
+    backbone_path: str | Path | None = None,
+    echo=print,
+) -> dict:
     """Run stage 1; write the best epoch's backbone directory to `out_dir`; return the manifest."""
-    from pipeline.vlm import backbone as vlm_mod
     from pipeline.store.units import make_source
+    from pipeline.vlm import backbone as vlm_mod
 
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     data = DataDir(data_dir)
@@ -297,8 +292,11 @@ def tune_qformer(cfg: Stage1Config, data_dir: str | Path, backbone: str, out_dir
         vlm.model.qformer.eval()
         score = {"epoch": epoch, "loss": float(np.mean(losses)), **validate()}
         history.append(score)
-        echo(f"epoch {epoch}/{cfg.epochs}: loss {score['loss']:.3f}  BLEU-4 {score['bleu4']:.2f}" + _g(score)
-             + f"  ({time.perf_counter() - t0:.0f} s)")  # fmt: skip
+        echo(
+            f"epoch {epoch}/{cfg.epochs}: loss {score['loss']:.3f}  BLEU-4 {score['bleu4']:.2f}"
+            + _g(score)
+            + f"  ({time.perf_counter() - t0:.0f} s)"
+        )
         if score["select"] > best["select"] or best_state is None:
             best = score
             best_state = {n: p.detach().clone() for n, p in named}
@@ -315,7 +313,7 @@ def tune_qformer(cfg: Stage1Config, data_dir: str | Path, backbone: str, out_dir
             "best_epoch": best["epoch"],
             "history": [{k: v for k, v in h.items() if k != "example"} for h in history],
             "seconds": round(time.perf_counter() - t0, 1),
-        },  # fmt: skip
+        },
         "base_name": backbone,
         "trained": sorted({n.split(".")[0] for n, _ in named}),
         "tensors_sha256": hashlib.sha256(

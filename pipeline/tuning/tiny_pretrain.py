@@ -39,7 +39,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.common.errors import InputError
+from pipeline.common.errors import InputError, check_int, check_number
 from pipeline.common.precision import bf16_is_fast
 from pipeline.demo.captions import DemoLabeller, ViewLabels
 from pipeline.tuning.optim import param_groups, warmup_cosine_lr
@@ -71,13 +71,11 @@ class PretrainConfig:
     bf16: bool = field(default_factory=bf16_is_fast)
 
     def __post_init__(self) -> None:
-        if (
-            min(self.steps, self.batch_size, self.eval_views) < 1
-            or self.lr <= 0
-            or not self.align_weight >= 0
-            or self.align_temperature <= 0
-        ):
-            raise ValueError(f"invalid pre-training settings: {self}")
+        for name in ("steps", "batch_size", "eval_views"):
+            check_int(getattr(self, name), "pretrain config", name, 1)
+        for name in ("lr", "align_temperature"):
+            check_number(getattr(self, name), "pretrain config", name, "a positive number", low_open=True)
+        check_number(self.align_weight, "pretrain config", "align_weight", "a number >= 0")
 
 
 # the options `navgpt2 pretrain-tiny` exposes, with their PretrainConfig fields

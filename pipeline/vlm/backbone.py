@@ -27,8 +27,6 @@ from pipeline.common.errors import InputError
 from pipeline.store.provenance import STAGE1_FILE
 from pipeline.vlm import prompts
 from pipeline.vlm.backbone_dir import QFORMER_SUBFOLDER, config_digest, replace_dir, weights_digest
-from pipeline.vlm.backbone_dir import STAGE1_PREFIXES as STAGE1_PREFIXES  # re-exported: pipeline.tuning.stage1
-from pipeline.vlm.backbone_dir import STAGE1_WEIGHTS as STAGE1_WEIGHTS  # re-exported: pipeline.tuning.stage1
 from pipeline.vlm.loading import LoadedBackbone, checked_stage1_base, load_hf_backbone, marker_span, overlay_stage1
 from pipeline.vlm.presets import resolve_backbone
 

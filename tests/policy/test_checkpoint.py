@@ -2,18 +2,19 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 from safetensors.torch import load_file
 
-from pipeline.r2r.datadir import DataDir
 from pipeline.common.errors import InputError
-from pipeline.store.synthetic import write_random_store
-from pipeline.r2r.scoring import score_trajectories
-from policy.predict import evaluate_checkpoint
-from policy.model import PolicyConfig
+from pipeline.r2r.datadir import DataDir
 from pipeline.r2r.predictions import read_predictions
+from pipeline.r2r.scoring import score_trajectories
+from pipeline.store.synthetic import write_random_store
+from policy.config import PolicyConfig, TrainConfig
+from policy.predict import evaluate_checkpoint
 from policy.train import train_policy
-from policy.config import TrainConfig
 
 TINY = PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2)
 SPLITS = ["train", "val_seen", "val_unseen"]
@@ -39,14 +40,14 @@ def test_resume_is_bit_identical(grid_dir, store, tmp_path):
     with pytest.raises(InputError, match="already holds"):
         train_policy(_cfg(4), store, grid_dir, tmp_path / "b", progress=False)
     with pytest.raises(InputError, match="lr"):
-        train_policy(_cfg(6).replace(lr=0.1), store, grid_dir, tmp_path / "b", resume=True, progress=False)
+        train_policy(dataclasses.replace(_cfg(6), lr=0.1), store, grid_dir, tmp_path / "b", resume=True, progress=False)
 
 
 def test_resume_of_a_killed_cosine_run_is_bit_identical(grid_dir, store, tmp_path, monkeypatch):
     """The learning rate is a pure function of the iteration, so a resumed run anneals exactly as an unbroken one."""
     import policy.train as train_mod
 
-    cfg = _cfg(4).replace(lr_schedule="cosine", lr_decay_start=1, lr_final=1e-4)
+    cfg = dataclasses.replace(_cfg(4), lr_schedule="cosine", lr_decay_start=1, lr_final=1e-4)
     train_policy(cfg, store, grid_dir, tmp_path / "a", progress=False)
     real, calls = train_mod.apply_gradients, []
 
@@ -61,7 +62,9 @@ def test_resume_of_a_killed_cosine_run_is_bit_identical(grid_dir, store, tmp_pat
         train_policy(cfg, store, grid_dir, tmp_path / "b", progress=False)
     monkeypatch.setattr(train_mod, "apply_gradients", real)
     with pytest.raises(InputError, match="anneals its learning rate over 4 iterations"):
-        train_policy(cfg.replace(iterations=6), store, grid_dir, tmp_path / "b", resume=True, progress=False)
+        train_policy(
+            dataclasses.replace(cfg, iterations=6), store, grid_dir, tmp_path / "b", resume=True, progress=False
+        )
     train_policy(cfg, store, grid_dir, tmp_path / "b", resume=True, progress=False)
     a, b = load_file(tmp_path / "a" / "last.safetensors"), load_file(tmp_path / "b" / "last.safetensors")
     assert all((a[k] == b[k]).all() for k in a)

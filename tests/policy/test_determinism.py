@@ -7,9 +7,8 @@ import pytest
 from test_train_kill import canonical
 
 from pipeline.store.synthetic import write_random_store
-from policy.model import PolicyConfig
+from policy.config import PolicyConfig, TrainConfig
 from policy.train import train_policy
-from policy.config import TrainConfig
 
 TINY = PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2, dropout=0.0, feat_dropout=0.0)
 FILES = ("last.safetensors", "best.safetensors", "last.opt.pt", "metrics.jsonl")
@@ -21,8 +20,17 @@ def store(grid_dir, tmp_path):
 
 
 def _run(store, grid_dir, out, seed: int) -> dict[str, object]:
-    cfg = TrainConfig(iterations=4, batch_size=2, lr=1e-3, eval_every=2, eval_limit=2, eval_batch_size=4, seed=seed,
-                      threads=1, policy=TINY)  # fmt: skip
+    cfg = TrainConfig(
+        iterations=4,
+        batch_size=2,
+        lr=1e-3,
+        eval_every=2,
+        eval_limit=2,
+        eval_batch_size=4,
+        seed=seed,
+        threads=1,
+        policy=TINY,
+    )
     train_policy(cfg, store, grid_dir, out, progress=False)
     return {name: canonical(name, (out / name).read_bytes()) for name in FILES}
 

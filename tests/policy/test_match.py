@@ -27,8 +27,9 @@ def test_a_lone_candidate_blind_views_and_late_steps():
     assert not blind.any()  # zero views, zero features
     views = unit_rows(np.eye(3))
     late = match_features(views, text, step=40, bins=2).reshape(3, MATCH_STEPS, 2)
-    np.testing.assert_array_equal(late[:, -1], match_features(views, text, step=MATCH_STEPS - 1, bins=2)
-                                  .reshape(3, MATCH_STEPS, 2)[:, -1])  # fmt: skip
+    np.testing.assert_array_equal(
+        late[:, -1], match_features(views, text, step=MATCH_STEPS - 1, bins=2).reshape(3, MATCH_STEPS, 2)[:, -1]
+    )
     assert late[:, -1].any()
     short = match_features(views, text[:1], step=0, bins=3).reshape(3, MATCH_STEPS, 3)
     assert not short[:, 0, 1:].any()  # bins without a token stay 0

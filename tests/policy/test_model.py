@@ -5,9 +5,11 @@ from __future__ import annotations
 import pytest
 import torch
 
+from pipeline.common.errors import InputError
 from policy.batch import GraphBatch, InstructionBatch
+from policy.config import PolicyConfig
 from policy.layers import Packing
-from policy.model import GASAPolicy, PolicyConfig
+from policy.model import GASAPolicy
 
 D_LLM, H = 24, 32
 
@@ -15,16 +17,25 @@ D_LLM, H = 24, 32
 def _decision(gen: torch.Generator, n: int) -> dict[str, torch.Tensor]:
     action = torch.rand(n, generator=gen) > 0.3
     action[0] = True
-    return {"node_embeds": torch.randn(n, H, generator=gen), "step_ids": torch.randint(0, 9, (n,), generator=gen),
-            "pos_features": torch.randn(n, 14, generator=gen), "action_mask": action,
-            "distances_m": torch.rand(n, n, generator=gen) * 10}  # fmt: skip
+    return {
+        "node_embeds": torch.randn(n, H, generator=gen),
+        "step_ids": torch.randint(0, 9, (n,), generator=gen),
+        "pos_features": torch.randn(n, 14, generator=gen),
+        "action_mask": action,
+        "distances_m": torch.rand(n, n, generator=gen) * 10,
+    }
 
 
 def _batch(decisions: list[dict[str, torch.Tensor]], width: int) -> GraphBatch:
     b = len(decisions)
-    out = GraphBatch(torch.zeros(b, width, H), torch.zeros(b, width, dtype=torch.long), torch.zeros(b, width, 14),
-                     torch.zeros(b, width, dtype=torch.bool), torch.zeros(b, width, dtype=torch.bool),
-                     torch.zeros(b, width, width))  # fmt: skip
+    out = GraphBatch(
+        torch.zeros(b, width, H),
+        torch.zeros(b, width, dtype=torch.long),
+        torch.zeros(b, width, 14),
+        torch.zeros(b, width, dtype=torch.bool),
+        torch.zeros(b, width, dtype=torch.bool),
+        torch.zeros(b, width, width),
+    )
     for i, d in enumerate(decisions):
         n = len(d["step_ids"])
         out.node_embeds[i, :n], out.step_ids[i, :n], out.pos_features[i, :n] = (
@@ -86,11 +97,20 @@ def _flop_inputs(cfg: PolicyConfig, b: int, c: int, length: int, n: int):
     gen = torch.Generator().manual_seed(0)
     instr = InstructionBatch(torch.randn(b, length, D_LLM, generator=gen), torch.ones(b, length, dtype=torch.bool))
     match = torch.randn(b, c, match_dim(cfg.match_bins), generator=gen) if cfg.match_bins else None
-    pano = PanoramaBatch(torch.randn(b, c, cfg.n_query, D_LLM, generator=gen), torch.randn(b, c, LOC_DIM, generator=gen),
-                         torch.ones(b, c, dtype=torch.bool), match)  # fmt: skip
-    graph = GraphBatch(torch.randn(b, n, cfg.hidden, generator=gen), torch.zeros(b, n, dtype=torch.long),
-                       torch.randn(b, n, LOC_DIM, generator=gen), torch.ones(b, n, dtype=torch.bool),
-                       torch.ones(b, n, dtype=torch.bool), torch.rand(b, n, n, generator=gen))  # fmt: skip
+    pano = PanoramaBatch(
+        torch.randn(b, c, cfg.n_query, D_LLM, generator=gen),
+        torch.randn(b, c, LOC_DIM, generator=gen),
+        torch.ones(b, c, dtype=torch.bool),
+        match,
+    )
+    graph = GraphBatch(
+        torch.randn(b, n, cfg.hidden, generator=gen),
+        torch.zeros(b, n, dtype=torch.long),
+        torch.randn(b, n, LOC_DIM, generator=gen),
+        torch.ones(b, n, dtype=torch.bool),
+        torch.ones(b, n, dtype=torch.bool),
+        torch.rand(b, n, n, generator=gen),
+    )
     return instr, pano, graph
 
 
@@ -102,8 +122,13 @@ def test_analytic_flops_equal_torchs_count():
     from policy.model import policy_flops
 
     b, c, length, n = 3, 4, 7, 6
-    for change in ({}, {"match_bins": 3}, {"match_bins": 2, "match_only": True}, {"dynamic_fusion": True},
-                   {"ablation": "no-policy"}):  # fmt: skip
+    for change in (
+        {},
+        {"match_bins": 3},
+        {"match_bins": 2, "match_only": True},
+        {"dynamic_fusion": True},
+        {"ablation": "no-policy"},
+    ):
         cfg = PolicyConfig(hidden=H, heads=4, ffn=64, graph_layers=2, **change)
         model = GASAPolicy(cfg, D_LLM).eval()
         instr, pano, graph = _flop_inputs(cfg, b, c, length, n)
@@ -136,7 +161,7 @@ def test_match_only_reads_the_views_through_the_match_features_alone():
         other = model.encode_panorama(pano._replace(match=pano.match + 1.0))
     torch.testing.assert_close(out, same, rtol=0, atol=0)
     assert not torch.allclose(out, other)
-    with pytest.raises(ValueError, match="match_only=True needs match_bins > 0"):
+    with pytest.raises(InputError, match="match_only=true needs match_bins > 0"):
         PolicyConfig(match_only=True)
 
 

@@ -11,11 +11,14 @@ import torch
 from pipeline.r2r.datadir import DataDir
 from pipeline.store.latents import LatentStore
 from pipeline.store.synthetic import write_random_store
+from policy.config import PolicyConfig
 from policy.env import NavEnv, expert_action
-from policy.predict import score_predictions
-from policy.model import GASAPolicy, PolicyConfig
-from policy.rollout import ViewEmbeddingCache, _end, _panorama, rollout
+from policy.features import observations, panorama_batch
 from policy.match import match_features, phrase_means, unit_rows
+from policy.model import GASAPolicy
+from policy.predict import score_predictions
+from policy.rollout import _end, rollout
+from policy.view_cache import ViewEmbeddingCache
 
 TINY = PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2)
 SPLITS = ["train", "val_seen", "val_unseen"]
@@ -107,56 +110,6 @@ def test_expert_label_rule_first_index_wins_ties(world):
     assert expert_action(st, ["g00", "g01"]) == 0  # at the goal: STOP
 
 
-def test_walked_expert_cost_reads_the_partial_graph(world):
-    """The "walked" cost charges d(cur, v) as the agent would walk it on its partial map, "full" (DUET) as the
-    full graph has it: a ghost whose known route is long loses to a nearer one only under "walked"."""
-    data, store, _ = world
-    env = NavEnv(data, store)
-    (st,) = env.reset([data.episodes("val_seen")[0]])  # g00 -> g01 -> g11
-    st.gmap.observe("g00", 0, ["g01", "g10"], [5.0, 2.0])  # the map's only route to g01 is 5 m long
-    env.move(st, "g10")
-    st.gmap.observe("g10", 1, ["g00", "g20"], [2.0, 2.0])  # g11 not seen from g10
-    nodes = ["g00", "g01", "g10", "g20"]
-    # full: g01 4 + 2 m, g20 2 + 4 m, a tie the first index wins; walked: g01 2 + 5 + 2 m against g20's 6 m
-    assert expert_action(st, nodes) == expert_action(st, nodes, "full") == 2
-    assert expert_action(st, nodes, "walked") == 4
-    with pytest.raises(ValueError, match="full, walked|'full', 'walked'"):
-        expert_action(st, nodes, "euclid")
-
-
-def test_walked_expert_cost_keeps_the_teacher_labels(world):
-    data, store, model = world
-    eps = data.episodes("train") + data.episodes("val_unseen")
-    env = NavEnv(data, store)
-    full = rollout(model, env, eps, "teacher")
-    walked = rollout(model, env, eps, "teacher", expert_cost="walked")
-    assert walked.log.labels == full.log.labels and walked.log.chosen == full.log.chosen
-
-
-def test_walked_labels_never_cost_more_to_follow(tiny_world, tmp_path):
-    """On the same exploring rollout (the labels do not steer it), the "walked" label is never dearer to follow
-    (walk on the map, then full-graph to the goal) than DUET's, and in demo houses it is metres cheaper at some
-    decisions. (On the test grid every route is Manhattan, so the two rules always agree.)"""
-    from benchmarks.expert_labels import label_costs
-
-    store = LatentStore(write_random_store(tmp_path / "store", tiny_world, ["val_unseen"], d_model=16))
-    data = DataDir(tiny_world)
-    torch.manual_seed(0)
-    model = GASAPolicy(TINY, store.d_model).eval()
-    env = NavEnv(data, store)
-    eps = data.episodes("val_unseen")[:32]
-    runs = []
-    for cost in ("full", "walked"):
-        torch.manual_seed(3)
-        runs.append(rollout(model, env, eps, "expl_sample", expert_cost=cost, with_loss=False))
-    full, walked = runs
-    assert full.log.chosen == walked.log.chosen
-    fc, wc = label_costs(full.log, full.states), label_costs(walked.log, walked.states)
-    assert (wc <= fc + 1e-4).all()
-    differ = np.asarray(full.log.labels) != np.asarray(walked.log.labels)
-    assert (fc - wc)[differ].max() > 1.0  # some differ by more than a float32 near-tie
-
-
 def test_blind_zeroes_view_latents(world):
     data, store, _ = world
     for blind, nonzero in ((False, True), (True, False)):
@@ -165,7 +118,8 @@ def test_blind_zeroes_view_latents(world):
         for s in states:
             cs, _ = env.candidates("grid", s.viewpoint)
             s.gmap.observe(s.viewpoint, 0, [c.viewpoint for c in cs], [c.distance_m for c in cs])
-        _, pano = _panorama(env, states, torch.float32)
+        _, rows, locs = observations(env, states)
+        pano = panorama_batch(env, rows, locs, torch.float32)
         assert bool(pano.view_latents.abs().sum() > 0) == nonzero
 
 
@@ -226,33 +180,6 @@ def test_expert_mix_one_walks_the_expert_path_zero_is_on_policy(world, feedback)
     torch.manual_seed(5)
     half = rollout(model, env, eps, feedback, expert_mix=0.5)
     assert half.log.chosen not in (plain.log.chosen, teacher.log.chosen)
-
-
-def test_geometry_ensemble_acts_on_the_mean_log_probability_of_both_streams(world, monkeypatch):
-    """At the first decision every stream sees the same state: the ensemble scores it exactly as the plain and the
-    geometry-masked rollouts do, and acts on the renormalised mean of the two log-probabilities."""
-    data, store, model = world
-    eps = data.episodes("val_unseen")
-    env = NavEnv(data, store)
-    calls: list[torch.Tensor] = []
-    real = model.score_nodes
-    monkeypatch.setattr(model, "score_nodes", lambda *a: calls.append(real(*a).float()) or calls[-1])
-    firsts = []
-    for m, e in ((False, False), (True, False), (False, True)):
-        calls.clear()
-        res = rollout(model, env, eps, "argmax", mask_geometry=m, geometry_ensemble=e)
-        firsts.append(calls[: 1 + e])
-    (plain,), (masked,), (both_plain, both_masked) = firsts
-    assert not torch.allclose(plain, masked, atol=1e-3)  # the geometry matters
-    torch.testing.assert_close(both_plain, plain)
-    torch.testing.assert_close(both_masked, masked)
-    b = len(eps)
-    mean = (plain.log_softmax(-1) + masked.log_softmax(-1)) / 2
-    ce = torch.nn.functional.cross_entropy(mean, torch.tensor(res.log.labels[:b]), reduction="none")
-    np.testing.assert_allclose(res.log.inline_ce[:b], ce.numpy(), rtol=1e-5)
-    assert res.log.cand_loc[0].any()  # the log keeps the unmasked stream
-    with pytest.raises(ValueError, match="greedy evaluation"):
-        rollout(model, env, eps, "sample", geometry_ensemble=True)
 
 
 @pytest.mark.parametrize("variant", ["plain", "fusion", "match"])

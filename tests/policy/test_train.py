@@ -2,27 +2,41 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
-import subprocess
-import sys
 
 import pytest
 import torch
 
-from pipeline.r2r.datadir import DataDir
+from pipeline.common.config import build, override
 from pipeline.common.errors import InputError
+from pipeline.r2r.datadir import DataDir
 from pipeline.store.latents import LatentStore
 from pipeline.store.synthetic import write_random_store
+from policy.config import PolicyConfig, TrainConfig, load_train_config
 from policy.env import NavEnv
-from policy.model import GASAPolicy, PolicyConfig
+from policy.model import GASAPolicy
 from policy.rollout import rollout
-from policy.train import batch_at, iteration_loss, train_policy
-from policy.config import TrainConfig
+from policy.train import batch_at, dagger_rollout, train_policy
 from tests.conftest import REPO
 
 TINY = PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2)
 SPLITS = ["train", "val_seen", "val_unseen"]
+
+
+def iteration_loss(model, env, batches, cfg: TrainConfig) -> tuple[torch.Tensor, int]:
+    """The reference objective `iteration_backward` is held to: bc_weight * L_BC + L_DAgger from each rollout's
+    own loss (L_DAgger alone with `official_loss`, whose teacher rollout still runs; L_BC alone in mode "bc")."""
+    bc_eps, dagger_eps = batches
+    kw = {"max_steps": cfg.max_steps, "bf16": cfg.bf16}
+    if cfg.mode == "bc":
+        return rollout(model, env, bc_eps, "teacher", **kw).loss / len(bc_eps), len(bc_eps)
+    bc = rollout(model, env, bc_eps, "teacher", **kw).loss / len(bc_eps)
+    if cfg.official_loss:
+        bc = torch.zeros(())
+    dagger = dagger_rollout(model, env, dagger_eps, cfg, **kw).loss / len(dagger_eps)
+    return cfg.bc_weight * bc + dagger, len(bc_eps) + len(dagger_eps)
 
 
 @pytest.fixture
@@ -30,46 +44,37 @@ def store(grid_dir, tmp_path):
     return write_random_store(tmp_path / "store", grid_dir, SPLITS, d_model=16, seed=0)
 
 
-def test_import_policy_does_not_import_transformers():
-    code = "import policy, policy.train, policy.predict, policy.checkpoint, sys; print('transformers' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
-    assert out.stdout.strip() == "False"
-
-
 def test_config_presets_load_and_validate():
-    demo = TrainConfig.from_json(REPO / "manifests" / "train_demo.json")
-    official = TrainConfig.from_json(REPO / "manifests" / "train_official.json")
+    demo = load_train_config("demo")
+    official = load_train_config(REPO / "manifests" / "train_official.json")
     assert official == TrainConfig()
     assert (official.lr, official.batch_size, official.iterations, official.grad_clip) == (1e-5, 2, 200_000, 40.0)
     assert demo.batch_size >= 16 and demo.iterations < official.iterations
-    assert TrainConfig.from_json(REPO / "manifests" / "train_demo.json", lr=0.5).lr == 0.5
+    assert load_train_config("demo", {"lr": 0.5}).lr == 0.5
     # the vision check's recipe is the demo preset with the phrase-level match features, and its DAgger
     # fine-tune keeps that architecture (init_from needs the same one) at a tenth of the rate
-    vision = TrainConfig.from_json(REPO / "manifests" / "train_demo_vision.json")
-    dagger = TrainConfig.from_json(REPO / "manifests" / "train_demo_dagger.json")
+    vision = load_train_config("demo_vision")
+    dagger = load_train_config("demo_dagger")
     match = {"match_bins": 8, "match_only": True, "match_window": 3}
-    assert vision == demo.replace(policy=match)
+    assert vision == override(demo, {"policy": match})
     assert dagger.policy == vision.policy and dagger.lr == vision.lr / 10
     assert dagger.mode == "bc+dagger" and dagger.bc_weight == 1.0
-    assert dagger.dagger_feedback == "expl_sample" and dagger.expert_cost == "full"
+    assert dagger.dagger_feedback == "expl_sample"
     with pytest.raises(InputError, match="batch_size"):
         TrainConfig(batch_size=0)
     with pytest.raises(InputError, match="unknown field"):
-        TrainConfig.from_dict({"learning_rate": 1.0})
+        build(TrainConfig, {"learning_rate": 1.0})
     with pytest.raises(InputError, match="mode"):
         TrainConfig(mode="rl")
     with pytest.raises(InputError, match="dagger_feedback"):
         TrainConfig(dagger_feedback="argmax")
     with pytest.raises(InputError, match="expl_max_ratio"):
         TrainConfig(expl_max_ratio=1.5)
-    with pytest.raises(InputError, match="expert_cost"):
-        TrainConfig(expert_cost="euclid")
     # a preset's string where a number belongs names its field (it was a bare TypeError from the comparison)
     with pytest.raises(InputError, match=r"train_fraction.*fraction in \(0, 1\], got '0.5'"):
-        TrainConfig.from_dict({"train_fraction": "0.5"}, "preset.json")
+        build(TrainConfig, {"train_fraction": "0.5"}, lambda field: "preset.json")
     for bounds in (
         {"train_fraction": 0.0},
-        {"geometry_dropout": -0.1},
         {"expert_mix": True},
         {"lr": float("nan")},
         {"seed": -1},
@@ -77,7 +82,7 @@ def test_config_presets_load_and_validate():
     ):
         with pytest.raises(InputError, match=next(iter(bounds))):
             TrainConfig(**bounds)
-    assert TrainConfig(train_fraction=1.0, geometry_dropout=0.0, expert_mix=1.0, expl_max_ratio=0.0).expert_mix == 1.0
+    assert TrainConfig(train_fraction=1.0, expert_mix=1.0, expl_max_ratio=0.0).expert_mix == 1.0
 
 
 def test_batches_cover_each_epoch_once():
@@ -99,18 +104,17 @@ def test_official_loss_keeps_only_the_dagger_term(grid_dir, store):
     torch.manual_seed(5)
     combined, n = iteration_loss(model, env, (bc_eps, dagger_eps), cfg)
     torch.manual_seed(5)
-    official, _ = iteration_loss(model, env, (bc_eps, dagger_eps), cfg.replace(official_loss=True))
+    official, _ = iteration_loss(model, env, (bc_eps, dagger_eps), dataclasses.replace(cfg, official_loss=True))
     assert n == 8
     assert combined.item() == pytest.approx(0.2 * bc + dagger, rel=1e-5)
     assert official.item() == pytest.approx(dagger, rel=1e-5)
     torch.manual_seed(5)
-    bc_only, n = iteration_loss(model, env, (bc_eps, dagger_eps), cfg.replace(mode="bc"))
+    bc_only, n = iteration_loss(model, env, (bc_eps, dagger_eps), dataclasses.replace(cfg, mode="bc"))
     assert bc_only.item() == pytest.approx(bc, rel=1e-5) and n == 4
 
 
 def test_training_lowers_the_loss_and_writes_the_run(grid_dir, store, tmp_path):
-    cfg = TrainConfig(iterations=150, batch_size=8, lr=1e-3, mode="bc", eval_every=50, eval_batch_size=8,
-                      policy=TINY)  # fmt: skip
+    cfg = TrainConfig(iterations=150, batch_size=8, lr=1e-3, mode="bc", eval_every=50, eval_batch_size=8, policy=TINY)
     summary = train_policy(cfg, store, grid_dir, tmp_path / "run", progress=False)
     rows = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == [50, 100, 150]
@@ -135,8 +139,19 @@ def test_train_fraction_and_blind_are_applied(grid_dir, store, tmp_path):
 
 def test_augmentation_file_is_mixed_in(grid_dir, tmp_path):
     aug = tmp_path / "aug.json"
-    aug.write_text(json.dumps([{"scan": "grid", "path_id": "aug0", "path": ["g00", "g01"], "heading": 0.0,
-                                "instructions": ["go one step"]}]))  # fmt: skip
+    aug.write_text(
+        json.dumps(
+            [
+                {
+                    "scan": "grid",
+                    "path_id": "aug0",
+                    "path": ["g00", "g01"],
+                    "heading": 0.0,
+                    "instructions": ["go one step"],
+                }
+            ]
+        )
+    )
     store = write_random_store(tmp_path / "s2", grid_dir, SPLITS, d_model=16, extra_annotations=[aug])
     cfg = TrainConfig(iterations=2, batch_size=2, eval_every=2, eval_limit=1, aug_path=str(aug), policy=TINY)
     summary = train_policy(cfg, store, grid_dir, tmp_path / "run", progress=False)
@@ -153,11 +168,24 @@ def test_chunked_backward_gives_the_gradients_of_the_whole_loss(grid_dir, store,
     data, latents = DataDir(grid_dir), LatentStore(store)
     env = NavEnv(data, latents)
     torch.manual_seed(0)
-    pc = PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2, dropout=0.0, feat_dropout=0.0,
-                      dynamic_fusion=mode == "dynamic_fusion")  # fmt: skip
+    pc = PolicyConfig(
+        hidden=32,
+        heads=2,
+        ffn=64,
+        pano_layers=1,
+        graph_layers=2,
+        dropout=0.0,
+        feat_dropout=0.0,
+        dynamic_fusion=mode == "dynamic_fusion",
+    )
     model = GASAPolicy(pc, 16).train()
-    cfg = TrainConfig(policy=model.cfg, bf16=False, mode="bc" if mode == "bc" else "bc+dagger", official_loss=mode == "official",
-                      dagger_feedback="expl_sample" if mode == "expl_sample" else "sample")  # fmt: skip
+    cfg = TrainConfig(
+        policy=model.cfg,
+        bf16=False,
+        mode="bc" if mode == "bc" else "bc+dagger",
+        official_loss=mode == "official",
+        dagger_feedback="expl_sample" if mode == "expl_sample" else "sample",
+    )
     batches = (data.episodes("train")[:5], data.episodes("train")[5:10])
     torch.manual_seed(7)
     whole, _ = iteration_loss(model, env, batches, cfg)
@@ -199,10 +227,14 @@ def test_cosine_lr_schedule_holds_then_anneals_to_lr_final(grid_dir, store, tmp_
     want = [1e-3, 1e-4 + 9e-4 * (1 + 0.5**0.5) / 2, 5.5e-4, 1e-4 + 9e-4 * (1 - 0.5**0.5) / 2, 1e-4]
     assert [cfg.lr_at(i) for i in range(1, 6)] == pytest.approx(want, rel=1e-12)
     assert TrainConfig(lr=2e-3).lr_at(7) == 2e-3  # the official schedule: constant
-    for bad, field in (({"lr_schedule": "step"}, "lr_schedule"), ({"lr_final": 2e-3}, "lr_final"),
-                       ({"lr_decay_start": 5}, "lr_decay_start"), ({"lr_final": -1.0}, "lr_final")):  # fmt: skip
+    for bad, field in (
+        ({"lr_schedule": "step"}, "lr_schedule"),
+        ({"lr_final": 2e-3}, "lr_final"),
+        ({"lr_decay_start": 5}, "lr_decay_start"),
+        ({"lr_final": -1.0}, "lr_final"),
+    ):
         with pytest.raises(InputError, match=field):
-            cfg.replace(**bad)
+            override(cfg, bad)
     seen: list[float] = []
     real = train_mod.apply_gradients
 
@@ -211,97 +243,9 @@ def test_cosine_lr_schedule_holds_then_anneals_to_lr_final(grid_dir, store, tmp_
         real(model, opt, clip)
 
     monkeypatch.setattr(train_mod, "apply_gradients", spy)
-    run = cfg.replace(batch_size=2, eval_every=5, eval_limit=1, mode="bc", policy=TINY)
+    run = dataclasses.replace(cfg, batch_size=2, eval_every=5, eval_limit=1, mode="bc", policy=TINY)
     train_policy(run, store, grid_dir, tmp_path / "run", progress=False)
     assert seen == pytest.approx(want, rel=1e-12)
-
-
-def test_masked_geometry_loss_reads_no_location_feature(grid_dir, store):
-    """sap_warmup's loss pass: scrambling every location/position feature changes the plain loss, not the masked one."""
-    import numpy as np
-
-    from policy.rollout import decisions_loss
-
-    env = NavEnv(DataDir(grid_dir), LatentStore(store))
-    torch.manual_seed(0)
-    model = GASAPolicy(TINY, env.store.d_model).eval()
-    eps = DataDir(grid_dir).episodes("train")[:2]
-    log = rollout(model, env, eps, "teacher", bf16=False, with_loss=False).log
-    rng = np.random.default_rng(0)
-    scrambled = log.subset(0, len(eps))
-    scrambled.cand_loc = [rng.normal(size=x.shape).astype(np.float32) for x in log.cand_loc]
-    scrambled.pos = [rng.normal(size=x.shape).astype(np.float32) for x in log.pos]
-    with torch.no_grad():
-        plain, plain_scrambled = (decisions_loss(model, env, eps, lg, False) for lg in (log, scrambled))
-        masked, masked_scrambled = (
-            decisions_loss(model, env, eps, lg, False, mask_geometry=True) for lg in (log, scrambled)
-        )
-    assert abs(plain.item() - plain_scrambled.item()) > 1e-3
-    assert masked.item() == pytest.approx(masked_scrambled.item(), abs=1e-6)
-    assert abs(masked.item() - plain.item()) > 1e-3
-
-
-def test_geometry_dropout_masks_whole_episodes(grid_dir, store):
-    """A [B] mask zeroes the location features of those episodes only: the batch's loss is the sum of each episode's
-    loss, masked or plain."""
-    import numpy as np
-
-    from policy.rollout import decisions_loss
-
-    env = NavEnv(DataDir(grid_dir), LatentStore(store))
-    torch.manual_seed(0)
-    model = GASAPolicy(TINY, env.store.d_model).eval()
-    eps = DataDir(grid_dir).episodes("train")[:3]
-    log = rollout(model, env, eps, "teacher", bf16=False, with_loss=False).log
-    which = np.array([True, False, True])
-    with torch.no_grad():
-        batch = decisions_loss(model, env, eps, log, False, mask_geometry=which).item()
-        parts = sum(
-            decisions_loss(model, env, eps[i : i + 1], log.subset(i, i + 1), False, mask_geometry=bool(which[i])).item()
-            for i in range(3)
-        )
-        plain = decisions_loss(model, env, eps, log, False).item()
-    assert batch == pytest.approx(parts, rel=1e-5)
-    assert abs(batch - plain) > 1e-3
-    with pytest.raises(InputError, match="geometry_dropout"):
-        TrainConfig(geometry_dropout=1.0)
-
-
-def test_sap_warmup_masks_geometry_then_trains_the_mode(grid_dir, store, tmp_path, monkeypatch):
-    import policy.train as train_mod
-
-    calls: list[tuple[str, bool]] = []
-    real = train_mod.iteration_backward
-
-    def spy(model, env, batches, cfg, max_slots=None, mask_geometry=False):
-        calls.append((cfg.mode, mask_geometry))
-        return real(model, env, batches, cfg, max_slots, mask_geometry)
-
-    monkeypatch.setattr(train_mod, "iteration_backward", spy)
-    cfg = TrainConfig(iterations=4, batch_size=2, eval_every=4, eval_limit=1, sap_warmup=2, bc_warmup=1, policy=TINY)
-    train_policy(cfg, store, grid_dir, tmp_path / "run", progress=False)
-    # 1-2: geometry-masked teacher forcing; 3: bc_warmup (plain BC); 4: the mode
-    assert calls == [("bc", True), ("bc", True), ("bc", False), ("bc+dagger", False)]
-    with pytest.raises(InputError, match="sap_warmup"):
-        TrainConfig(sap_warmup=-1)
-    with pytest.raises(InputError, match="sap_warmup needs view latents"):
-        TrainConfig(sap_warmup=1, blind=True)
-
-
-def test_geometry_ensemble_picks_the_checkpoint_and_is_the_evaluation_default(grid_dir, store, tmp_path):
-    """A run with geometry_ensemble evaluates with it during training, and `navgpt2 evaluate` rolls its checkpoint
-    out the same way unless told otherwise: the metrics logged at the last iteration are what evaluate gives."""
-    from policy.predict import evaluate_checkpoint
-
-    cfg = TrainConfig(iterations=3, batch_size=4, eval_every=3, mode="bc", geometry_dropout=0.5,
-                      geometry_ensemble=True, eval_splits=("val_unseen",), policy=TINY)  # fmt: skip
-    train_policy(cfg, store, grid_dir, tmp_path / "run", progress=False)
-    logged = json.loads((tmp_path / "run" / "metrics.jsonl").read_text().splitlines()[-1])["splits"]["val_unseen"]
-    ck = tmp_path / "run" / "last.safetensors"
-    as_trained = evaluate_checkpoint(ck, store, grid_dir, "val_unseen", batch_size=cfg.eval_batch_size).metrics
-    forced = evaluate_checkpoint(ck, store, grid_dir, "val_unseen", batch_size=cfg.eval_batch_size,
-                                 geometry_ensemble=True).metrics  # fmt: skip
-    assert as_trained == pytest.approx(logged) and forced == as_trained
 
 
 def test_init_from_starts_from_another_runs_weights(grid_dir, store, tmp_path):
@@ -310,14 +254,21 @@ def test_init_from_starts_from_another_runs_weights(grid_dir, store, tmp_path):
     base = TrainConfig(iterations=2, batch_size=2, eval_every=2, eval_limit=1, mode="bc", policy=TINY)
     train_policy(base, store, grid_dir, tmp_path / "bc", progress=False)
     start, _ = read_weights(tmp_path / "bc" / "last.safetensors")
-    tune = TrainConfig(iterations=1, batch_size=2, eval_every=1, eval_limit=1, lr=1e-12, policy=TINY,
-                       init_from=str(tmp_path / "bc" / "last.safetensors"))  # fmt: skip
+    tune = TrainConfig(
+        iterations=1,
+        batch_size=2,
+        eval_every=1,
+        eval_limit=1,
+        lr=1e-12,
+        policy=TINY,
+        init_from=str(tmp_path / "bc" / "last.safetensors"),
+    )
     train_policy(tune, store, grid_dir, tmp_path / "dagger", progress=False)
     after, meta = read_weights(tmp_path / "dagger" / "last.safetensors")
     assert meta.train.init_from == str(tmp_path / "bc" / "last.safetensors")
     for name, w in start.items():  # lr 1e-12: one step leaves the initial weights
         torch.testing.assert_close(after[name], w, rtol=0, atol=1e-6)
-    other = tune.replace(policy={"hidden": 16, "heads": 2})
+    other = override(tune, {"policy": {"hidden": 16, "heads": 2}})
     with pytest.raises(InputError, match="architecture.*hidden"):
         train_policy(other, store, grid_dir, tmp_path / "bad", progress=False)
     assert not (tmp_path / "bad").exists()  # refused before the run directory is made
@@ -326,7 +277,7 @@ def test_init_from_starts_from_another_runs_weights(grid_dir, store, tmp_path):
 def test_loss_chunks_fit_the_slot_budget():
     import numpy as np
 
-    from policy.rollout import DecisionLog
+    from policy.replay import DecisionLog
     from policy.train import loss_chunks
 
     log = DecisionLog()

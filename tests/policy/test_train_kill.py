@@ -26,9 +26,25 @@ from policy.checkpoint import read_weights
 
 pytestmark = pytest.mark.slow
 
-PRESET = {"iterations": 12, "batch_size": 2, "lr": 1e-3, "eval_every": 4, "eval_limit": 2, "eval_batch_size": 4,
-          "threads": 1, "seed": 3,
-          "policy": {"hidden": 32, "heads": 2, "ffn": 64, "pano_layers": 1, "graph_layers": 2, "dropout": 0.0, "feat_dropout": 0.0}}  # fmt: skip
+PRESET = {
+    "iterations": 12,
+    "batch_size": 2,
+    "lr": 1e-3,
+    "eval_every": 4,
+    "eval_limit": 2,
+    "eval_batch_size": 4,
+    "threads": 1,
+    "seed": 3,
+    "policy": {
+        "hidden": 32,
+        "heads": 2,
+        "ffn": 64,
+        "pano_layers": 1,
+        "graph_layers": 2,
+        "dropout": 0.0,
+        "feat_dropout": 0.0,
+    },
+}
 RUN_FILES = ("last.safetensors", "last.opt.pt", "best.safetensors", "metrics.jsonl", "config.json")
 
 _BOOT = r"""
@@ -96,8 +112,18 @@ def world(tmp_path_factory) -> Path:
 
 
 def _args(world: Path, out: Path, *extra: str) -> list[str]:
-    return ["train-policy", "--store", str(world / "store"), "--data-dir", str(world / "data"), "--out", str(out),
-            "--preset", str(world / "preset.json"), *extra]  # fmt: skip
+    return [
+        "train-policy",
+        "--store",
+        str(world / "store"),
+        "--data-dir",
+        str(world / "data"),
+        "--out",
+        str(out),
+        "--preset",
+        str(world / "preset.json"),
+        *extra,
+    ]
 
 
 def _env(**extra: str) -> dict[str, str]:
@@ -117,8 +143,14 @@ def _run(args: list[str]) -> None:
 
 
 def _killed(args: list[str], at: str) -> None:
-    r = subprocess.run([sys.executable, "-c", _BOOT, *args], cwd=REPO, env=_env(NAVGPT2_TEST_KILL_AT=at),
-                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    r = subprocess.run(
+        [sys.executable, "-c", _BOOT, *args],
+        cwd=REPO,
+        env=_env(NAVGPT2_TEST_KILL_AT=at),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == -signal.SIGKILL, f"{at}: rc {r.returncode}\n{r.stderr[-3000:]}"
 
 
@@ -155,8 +187,17 @@ def reference(world, tmp_path_factory) -> dict[str, object]:
     return _files(run)
 
 
-@pytest.mark.parametrize("at", ["after_checkpoint:1", "after_checkpoint:2", "between_halves:1", "between_halves:2",
-                                "mid_write:2", "before_checkpoint:2"])  # fmt: skip
+@pytest.mark.parametrize(
+    "at",
+    [
+        "after_checkpoint:1",
+        "after_checkpoint:2",
+        "between_halves:1",
+        "between_halves:2",
+        "mid_write:2",
+        "before_checkpoint:2",
+    ],
+)
 def test_killed_then_resumed_equals_uninterrupted(world, reference, tmp_path, at):
     run = tmp_path / "run"
     _killed(_args(world, run), at)
@@ -171,8 +212,13 @@ def test_killed_then_resumed_equals_uninterrupted(world, reference, tmp_path, at
 def test_killed_from_outside_after_first_checkpoint(world, reference, tmp_path):
     """A real external SIGKILL at whatever moment follows the first last.safetensors (no bootstrap)."""
     run = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "cli", *_args(world, run)], cwd=REPO, env=_env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cli", *_args(world, run)],
+        cwd=REPO,
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.monotonic() + 240
     try:
         while not (run / "last.safetensors").exists() and proc.poll() is None and time.monotonic() < deadline:

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from pipeline.common.errors import InputError
-from pipeline.store.extract import ExtractConfig, resolved_dtype
 from pipeline.common.precision import ENV_OVERRIDE, bf16_is_fast, cpu_has_native_bf16, default_compute_dtype
+from pipeline.store.extract import ExtractConfig, resolved_dtype
 from policy.config import TrainConfig
 
 
@@ -46,8 +46,11 @@ def test_without_override_the_cpu_flags_decide(monkeypatch):
 def test_explicit_dtype_and_saved_configs_are_kept(monkeypatch):
     """A run's saved config and an explicit --dtype win over the machine: resume/evaluate compute alike."""
     monkeypatch.setenv(ENV_OVERRIDE, "0")
-    saved = TrainConfig(bf16=True).to_dict()
-    assert TrainConfig.from_dict(saved).bf16 is True
+    from pipeline.common.config import to_dict
+    from policy.config import saved_train_config
+
+    saved = to_dict(TrainConfig(bf16=True))
+    assert saved_train_config(saved, "config.json").bf16 is True
     assert (
         resolved_dtype(ExtractConfig(split="train", data_dir=Path("d"), store=Path("s"), dtype="bf16"), None) == "bf16"
     )
@@ -93,7 +96,9 @@ def test_a_bad_override_is_named_not_blamed_on_the_preset(monkeypatch, tmp_path)
     monkeypatch.setenv(ENV_OVERRIDE, "yes")
     preset = tmp_path / "preset.json"
     preset.write_text("{}")
-    for load in (TrainConfig.from_json, Stage1Config.from_json):
+    from pipeline.common.config import load
+
+    for cls in (TrainConfig, Stage1Config):
         with pytest.raises(InputError) as e:
-            load(preset)
+            load(cls, preset)
         assert e.value.path == ENV_OVERRIDE

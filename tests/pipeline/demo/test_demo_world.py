@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.r2r.candidates import scan_candidates
-from pipeline.r2r.datadir import SPLITS, DataDir
+from pipeline.common.errors import InputError
 from pipeline.demo import generate_world
 from pipeline.demo.geometry import build_scene, object_visible
 from pipeline.demo.language import travel_headings
-from pipeline.common.errors import InputError
+from pipeline.r2r.candidates import scan_candidates
+from pipeline.r2r.datadir import SPLITS, DataDir
 
 
 @pytest.fixture(scope="module")
@@ -193,9 +193,13 @@ def test_reading_with_and_without_vision():
     from pipeline.demo.language import Segment, reading
 
     world = {"objects": [{"colour": "red", "type": "table"}, {"colour": "pink", "type": "sofa"}]}
-    base = [Segment("start", 0, "kitchen", -1, "left"), Segment("enter_obj", 2, "bedroom", 0, ""),
-            Segment("turn_obj", 3, "bedroom", 1, "right"), Segment("stairs_up", 4, "stairs", -1, ""),
-            Segment("stop_obj", 5, "bedroom", 1, "")]  # fmt: skip
+    base = [
+        Segment("start", 0, "kitchen", -1, "left"),
+        Segment("enter_obj", 2, "bedroom", 0, ""),
+        Segment("turn_obj", 3, "bedroom", 1, "right"),
+        Segment("stairs_up", 4, "stairs", -1, ""),
+        Segment("stop_obj", 5, "bedroom", 1, ""),
+    ]
     assert reading(world, base, blind=True) == (("start", "left"), ("turn", "right"), ("stairs_up",))
     assert reading(world, base, blind=False)[1] == ("enter_obj", "bedroom", "red table", "")
     other_room = [base[0], base[1]._replace(room="office", obj=1), *base[2:]]

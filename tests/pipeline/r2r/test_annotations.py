@@ -2,8 +2,8 @@ import json
 
 import pytest
 
-from pipeline.r2r.datadir import DataDir
 from pipeline.common.errors import InputError
+from pipeline.r2r.datadir import DataDir
 from tests.conftest import real_data
 
 GOOD = {

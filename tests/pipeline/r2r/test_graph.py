@@ -3,9 +3,9 @@ import json
 import numpy as np
 import pytest
 
+from pipeline.common.errors import InputError
 from pipeline.r2r.connectivity import read_connectivity
 from pipeline.r2r.datadir import DataDir
-from pipeline.common.errors import InputError
 from tests.conftest import real_data, write_scan
 
 

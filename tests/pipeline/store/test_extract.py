@@ -10,11 +10,11 @@ import pytest
 import torch
 from conftest import write_feature_world
 
-from pipeline.store import units as extract_units
-from pipeline.store import latents as store_module
+from pipeline.common.errors import InputError
 from pipeline.r2r.candidates import viewpoint_candidates
 from pipeline.r2r.datadir import DataDir
-from pipeline.common.errors import InputError
+from pipeline.store import latents as store_module
+from pipeline.store import units as extract_units
 from pipeline.store.extract import ExtractConfig, run_extract, split_views
 from pipeline.store.latents import MANIFEST_FILE, LatentStore
 from pipeline.vlm.backbone import FrozenVLM
@@ -27,8 +27,15 @@ def world(tmp_path_factory) -> Path:
 
 def _cfg(world: Path, store: Path, backbone: Path, split: str = "train", **kw) -> ExtractConfig:
     kw.setdefault("dtype", "fp32")
-    return ExtractConfig(split=split, data_dir=world, store=store, backbone_path=backbone,
-                         images=str(world / "feats.h5"), batch_size=kw.pop("batch_size", 8), **kw)  # fmt: skip
+    return ExtractConfig(
+        split=split,
+        data_dir=world,
+        store=store,
+        backbone_path=backbone,
+        images=str(world / "feats.h5"),
+        batch_size=kw.pop("batch_size", 8),
+        **kw,
+    )
 
 
 @pytest.fixture(scope="module")

@@ -97,8 +97,13 @@ app()
 def _grid(root: Path, scan: str, n: int) -> None:
     nodes = {f"{scan}{r}_{c}": (2.0 * c, 2.0 * r, 1.5) for r in range(n) for c in range(n)}
     steps = ((0, 1), (1, 0), (1, 1), (1, -1))
-    edges = [(f"{scan}{r}_{c}", f"{scan}{r + dr}_{c + dc}") for r in range(n) for c in range(n)
-             for dr, dc in steps if 0 <= r + dr < n and 0 <= c + dc < n]  # fmt: skip
+    edges = [
+        (f"{scan}{r}_{c}", f"{scan}{r + dr}_{c + dc}")
+        for r in range(n)
+        for c in range(n)
+        for dr, dc in steps
+        if 0 <= r + dr < n and 0 <= c + dc < n
+    ]
     write_scan(root, scan, nodes, edges)
 
 
@@ -116,9 +121,17 @@ def world(tmp_path_factory) -> Path:
     ann = root / "annotations"
     ann.mkdir()
     for split, scan, n in (("train", "big", 8), ("val_seen", "small", 5)):
-        recs = [{"distance": 2.0, "scan": scan, "path_id": f"{split}{k}", "path": [f"{scan}{k}_0", f"{scan}{k}_1"],
-                 "heading": 0.1 * k, "instructions": [f"walk ahead to door {k}", f"stop by lamp {k}"]}
-                for k in range(n)]  # fmt: skip
+        recs = [
+            {
+                "distance": 2.0,
+                "scan": scan,
+                "path_id": f"{split}{k}",
+                "path": [f"{scan}{k}_0", f"{scan}{k}_1"],
+                "heading": 0.1 * k,
+                "instructions": [f"walk ahead to door {k}", f"stop by lamp {k}"],
+            }
+            for k in range(n)
+        ]
         (ann / f"R2R_{split}.json").write_text(json.dumps(recs))
     data, rng = DataDir(root), np.random.default_rng(0)
     with h5py.File(root / "feats.h5", "w") as f:
@@ -131,9 +144,25 @@ def world(tmp_path_factory) -> Path:
 
 
 def _args(world: Path, store: Path, backbone: Path, split: str, workers: int = 0) -> list[str]:
-    return ["extract", "--split", split, "--data-dir", str(world), "--store", str(store), "--images",
-            str(world / "feats.h5"), "--backbone-path", str(backbone), "--dtype", "fp32", "--batch-size", "32",
-            "--workers", str(workers)]  # fmt: skip
+    return [
+        "extract",
+        "--split",
+        split,
+        "--data-dir",
+        str(world),
+        "--store",
+        str(store),
+        "--images",
+        str(world / "feats.h5"),
+        "--backbone-path",
+        str(backbone),
+        "--set",
+        "dtype=fp32",
+        "--set",
+        "batch_size=32",
+        "--set",
+        f"workers={workers}",
+    ]
 
 
 def _env(**extra: str) -> dict[str, str]:
@@ -149,8 +178,14 @@ def _run(args: list[str]) -> None:
 
 def _killed(args: list[str], at: str) -> None:
     """Run the CLI with the bootstrap; it must die by SIGKILL at `at`."""
-    r = subprocess.run([sys.executable, "-c", _BOOT, *args], cwd=REPO, env=_env(NAVGPT2_TEST_KILL_AT=at),
-                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    r = subprocess.run(
+        [sys.executable, "-c", _BOOT, *args],
+        cwd=REPO,
+        env=_env(NAVGPT2_TEST_KILL_AT=at),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == -signal.SIGKILL, f"{at}: rc {r.returncode}\n{r.stderr[-3000:]}"
 
 
@@ -205,8 +240,14 @@ def test_killed_dask_run_then_rerun_is_byte_identical(world, tiny_backbone, refe
     """`--workers 2`: the scheduler process and its workers all die (one process group) after the first chunk."""
     store = tmp_path / "latents.zarr"
     train = _args(world, store, tiny_backbone, "train", workers=2)
-    proc = subprocess.Popen([sys.executable, "-m", "cli", *train], cwd=REPO, env=_env(), start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cli", *train],
+        cwd=REPO,
+        env=_env(),
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     flags = store / "views" / "done" / "c"
     deadline = time.monotonic() + 240
     try:

@@ -7,13 +7,15 @@ import pytest
 import torch
 
 from pipeline.common.errors import InputError
-from pipeline.tuning.grounding import decision_sentence, grounding, names_any
 from pipeline.r2r.navgpt_instruct import read_stage1_records
-from pipeline.vlm.reasoner import Commitment, commitment
+from pipeline.tuning.grounding import decision_sentence, grounding, names_any
 from pipeline.tuning.optim import param_groups, warmup_cosine_lr
+from pipeline.vlm.reasoner import Commitment, commitment
 
-THOUGHT = ("I am in the hallway. The navigable directions lead to the kitchen to my right; a doorway behind me. "
-           "Moving to my right toward the kitchen brings me closer to the red sofa, so I choose the candidate at 88 degrees.")  # fmt: skip
+THOUGHT = (
+    "I am in the hallway. The navigable directions lead to the kitchen to my right; a doorway behind me. "
+    "Moving to my right toward the kitchen brings me closer to the red sofa, so I choose the candidate at 88 degrees."
+)
 
 
 def test_decision_sentence_is_the_last_one_with_a_decision_verb():
@@ -61,8 +63,14 @@ def _write(tmp_path, records):
     return p
 
 
-GOOD = {"scan": "s", "viewpoint": "a", "instruction": "go", "llm_thought": "I go.", "sample_id": "3_1",
-        "candidate": {"b": {"viewID": 13, "heading": 30.0}, "c": {"viewID": 20, "heading": -90.0}}}  # fmt: skip
+GOOD = {
+    "scan": "s",
+    "viewpoint": "a",
+    "instruction": "go",
+    "llm_thought": "I go.",
+    "sample_id": "3_1",
+    "candidate": {"b": {"viewID": 13, "heading": 30.0}, "c": {"viewID": 20, "heading": -90.0}},
+}
 
 
 def test_stage1_reader_keeps_candidate_order(tmp_path):
@@ -73,10 +81,13 @@ def test_stage1_reader_keeps_candidate_order(tmp_path):
 
 @pytest.mark.parametrize(
     ("change", "field"),
-    [({"llm_thought": ""}, "llm_thought"), ({"candidate": {}}, "candidate"),
-     ({"candidate": {"b": {"viewID": 36, "heading": 0}}}, "candidate.b.viewID"),
-     ({"candidate": {"b": {"viewID": 3, "heading": "x"}}}, "candidate.b.heading")],
-)  # fmt: skip
+    [
+        ({"llm_thought": ""}, "llm_thought"),
+        ({"candidate": {}}, "candidate"),
+        ({"candidate": {"b": {"viewID": 36, "heading": 0}}}, "candidate.b.viewID"),
+        ({"candidate": {"b": {"viewID": 3, "heading": "x"}}}, "candidate.b.heading"),
+    ],
+)
 def test_stage1_reader_names_the_bad_field(tmp_path, change, field):
     with pytest.raises(InputError, match=f"record 0: field '{field}'"):
         read_stage1_records(_write(tmp_path, [GOOD | change]))

@@ -12,13 +12,14 @@ from typer.testing import CliRunner
 from cli import app
 from pipeline.common.errors import InputError
 from pipeline.r2r.navgpt_instruct import read_stage1_records
-from pipeline.tuning.stage1 import Stage1Config, ViewFeatures, batch_loss, record_targets, tune_qformer
 from pipeline.store.provenance import STAGE1_FILE
+from pipeline.tuning.stage1 import Stage1Config, ViewFeatures, batch_loss, record_targets, tune_qformer
 from pipeline.vlm.backbone import FrozenVLM
 from pipeline.vlm.backbone_dir import STAGE1_PREFIXES, STAGE1_WEIGHTS
 
-CFG = Stage1Config(epochs=1, lr=1e-3, warmup_steps=2, batch_size=4, micro_batch=2, train_limit=8, val_limit=3,
-                   val_max_new_tokens=6)  # fmt: skip
+CFG = Stage1Config(
+    epochs=1, lr=1e-3, warmup_steps=2, batch_size=4, micro_batch=2, train_limit=8, val_limit=3, val_max_new_tokens=6
+)
 
 
 @pytest.fixture(scope="module")
@@ -150,6 +151,8 @@ def _stage1_base_gone(data, tmp):
 
 
 def test_config_fields_are_range_checked_with_their_own_message(tmp_path):
+    from pipeline.common.config import load
+
     # the old check said "positive int" for warmup_steps (0 is allowed) and "non-negative number" for lr (0 is
     # not), and let a NaN through every float field
     with pytest.raises(InputError, match=r"'warmup_steps'.*an int >= 0, got -1"):
@@ -163,7 +166,7 @@ def test_config_fields_are_range_checked_with_their_own_message(tmp_path):
     preset = tmp_path / "tune.json"
     preset.write_text('{"epochs": true}')
     with pytest.raises(InputError, match=r"tune\.json: field 'epochs': expected a positive int, got True"):
-        Stage1Config.from_json(preset)
+        load(Stage1Config, preset)
     assert Stage1Config(warmup_steps=0, weight_decay=0.0).warmup_steps == 0
 
 

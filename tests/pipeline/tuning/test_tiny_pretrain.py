@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.r2r.candidates import viewpoint_candidates
 from pipeline.demo.captions import DemoLabeller, Leads, ViewLabels
+from pipeline.r2r.candidates import viewpoint_candidates
 from pipeline.vlm.backbone import FrozenVLM
 from pipeline.vlm.presets import resolve_backbone
 
@@ -92,8 +92,18 @@ def test_pretraining_is_deterministic_and_learns(tiny_world, tmp_path):
 
     from pipeline.tuning.tiny_pretrain import PretrainConfig, pretrain_tiny
 
-    cfg = PretrainConfig(steps=12, batch_size=8, text_batch_size=2, lr=2e-3, warmup_steps=2, eval_views=8, max_views=48,
-                         world_seed=5, world_size="tiny", align_weight=1.0)  # fmt: skip
+    cfg = PretrainConfig(
+        steps=12,
+        batch_size=8,
+        text_batch_size=2,
+        lr=2e-3,
+        warmup_steps=2,
+        eval_views=8,
+        max_views=48,
+        world_seed=5,
+        world_size="tiny",
+        align_weight=1.0,
+    )
     runs = [pretrain_tiny(cfg, tmp_path / f"run{i}", tiny_world, echo=lambda *_: None) for i in range(2)]
     a, b = (load_file(tmp_path / f"run{i}" / "model.safetensors") for i in range(2))
     assert a.keys() == b.keys() and all(bool((a[k] == b[k]).all()) for k in a)
@@ -123,8 +133,9 @@ def test_shipped_tiny_describes_unseen_houses(tiny_world):
     random one cannot."""
     from pipeline.tuning.tiny_pretrain import caption_scores, describe
 
-    scores = _shipped_scores(tiny_world, ("tiny", "tiny-random"),
-                             lambda vlm, pixels, labels: caption_scores(describe(vlm, pixels), labels))  # fmt: skip
+    scores = _shipped_scores(
+        tiny_world, ("tiny", "tiny-random"), lambda vlm, pixels, labels: caption_scores(describe(vlm, pixels), labels)
+    )
     assert scores["tiny"]["destination_acc"] >= 50.0, scores
     assert scores["tiny-random"]["destination_acc"] <= 5.0, scores
 

@@ -9,9 +9,19 @@ from pipeline.vlm import prompts
 
 @pytest.mark.parametrize(
     ("deg", "word"),
-    [(0, "front"), (45, "front"), (-45, "front"), (45.01, "right"), (135, "right"), (-135, "left"),
-     (-45.01, "left"), (135.01, "rear"), (-135.01, "rear"), (180, "rear")],
-)  # fmt: skip
+    [
+        (0, "front"),
+        (45, "front"),
+        (-45, "front"),
+        (45.01, "right"),
+        (135, "right"),
+        (-135, "left"),
+        (-45.01, "left"),
+        (135.01, "rear"),
+        (-135.01, "rear"),
+        (180, "rear"),
+    ],
+)
 def test_direction_words_use_the_official_thresholds(deg, word):
     assert prompts.direction_word(deg) == word
 
@@ -25,8 +35,9 @@ def test_wrap_degrees_to_half_open_interval():
 
 def test_navigation_prompt_hand_written():
     slot = "[IMG]" + "<image>" * 2 + "[/IMG]"
-    got = prompts.navigation_prompt("Go to the kitchen.", [0.0, math.radians(-300.0), math.radians(-90.0),
-                                                             math.radians(170.0)], n_query=2)  # fmt: skip
+    got = prompts.navigation_prompt(
+        "Go to the kitchen.", [0.0, math.radians(-300.0), math.radians(-90.0), math.radians(170.0)], n_query=2
+    )
     want = (
         "You are navigating in an indoor environment given the instruction: [INST]Go to the kitchen.[/INST];\n\n"
         "The navigable locations are listed below: {"

@@ -1,0 +1,117 @@
+"""A training run directory: its metrics log, learning curve, resume and warm start.
+
+Files besides the checkpoints (`policy.checkpoint`): metrics.jsonl (one JSON line per evaluation: iteration,
+mean loss, metrics per split) and learning_curve.png, both rewritten atomically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+from pathlib import Path
+
+import torch
+
+from pipeline.common.config import to_dict
+from pipeline.common.errors import InputError
+from pipeline.common.jsonio import atomic_write_bytes
+from pipeline.store.latents import LatentStore
+from policy.checkpoint import LAST, OPT, check_store, load_training_state, read_weights
+from policy.config import TrainConfig
+from policy.model import GASAPolicy
+
+METRICS_FILE, CURVE_FILE = "metrics.jsonl", "learning_curve.png"
+
+
+def write_curve(run_dir: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in (run_dir / METRICS_FILE).read_text().splitlines() if line.strip()]
+    if not rows:
+        return
+    its = [r["iteration"] for r in rows]
+    fig, (ax_loss, ax_val) = plt.subplots(1, 2, figsize=(10, 4))
+    ax_loss.plot(its, [r["loss"] for r in rows], marker="o")
+    ax_loss.set(xlabel="iteration", ylabel="training loss", title="loss")
+    for split in rows[0]["splits"]:
+        for key, style in (("SR", "-"), ("SPL", "--")):
+            ax_val.plot(its, [r["splits"][split][key] for r in rows], style, marker="o", label=f"{split} {key}")
+    ax_val.set(xlabel="iteration", ylabel="%", title="validation")
+    ax_val.legend()
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    atomic_write_bytes(run_dir / CURVE_FILE, buf.getvalue())
+
+
+def resume_run(
+    run_dir: Path, cfg: TrainConfig, latents: LatentStore, model: GASAPolicy, opt: torch.optim.Optimizer
+) -> dict:
+    """Continue from last.opt.pt (weights, optimizer, RNG, loop); metrics lines after its iteration are dropped."""
+    tensors, meta = read_weights(run_dir / LAST)
+    check_store(run_dir / LAST, meta, latents)
+    if dataclasses.replace(meta.train, iterations=cfg.iterations) != cfg:
+        saved = to_dict(meta.train)
+        diff = sorted(k for k, v in to_dict(cfg).items() if saved[k] != v and k != "iterations")
+        raise InputError(
+            run_dir / LAST,
+            f"was trained with other settings ({', '.join(diff)}); resume with the same config (only iterations may grow)",
+            field="train_config",
+        )
+    if cfg.lr_schedule == "cosine" and meta.train.iterations != cfg.iterations:
+        # the cosine's horizon is the run's length: a longer run would jump back up to a rate already annealed past
+        raise InputError(
+            run_dir / LAST,
+            f"anneals its learning rate over {meta.train.iterations} iterations; resume it with the same iterations, or start a new run with init_from",
+            field="iterations",
+        )
+    state = load_training_state(run_dir)
+    it = state["iteration"]
+    if "model" not in state and it != meta.iteration:  # a training state written before it carried the weights
+        raise InputError(
+            run_dir, f"last.safetensors (iteration {meta.iteration}) and its optimizer state (iteration {it}) disagree"
+        )
+    try:
+        model.load_state_dict(state.get("model", tensors))
+        opt.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+    except (RuntimeError, ValueError, KeyError, TypeError) as e:
+        raise InputError(
+            run_dir / OPT, f"does not fit this policy ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
+        ) from None
+    metrics = run_dir / METRICS_FILE
+    if metrics.exists():
+        keep = [ln for ln in metrics.read_text().splitlines() if ln.strip() and json.loads(ln)["iteration"] <= it]
+        atomic_write_bytes(metrics, "".join(ln + "\n" for ln in keep).encode())
+    return {**state["loop"], "iteration": it}
+
+
+def init_weights(model: GASAPolicy, cfg: TrainConfig, latents: LatentStore) -> None:
+    """Start from another run's weights (optimizer state fresh): same store and architecture, or one clear line."""
+    path = Path(cfg.init_from)
+    tensors, meta = read_weights(path)
+    check_store(path, meta, latents)
+    mine, theirs = dataclasses.asdict(cfg.policy), dataclasses.asdict(meta.train.policy)
+    diff = sorted(k for k, v in mine.items() if theirs[k] != v and k not in ("dropout", "feat_dropout", "attention"))
+    if diff:
+        raise InputError(
+            path, f"has another policy architecture ({', '.join(diff)}); init_from needs the same one", field="policy"
+        )
+    model.load_state_dict(tensors)
+
+
+def new_run_dir(out: Path, latents: LatentStore) -> None:
+    """Create `out` for a fresh run; refuse one inside the store (the store's files must never change)."""
+    o, s = out.resolve(), latents.path.resolve()
+    if o == s or s in o.parents:
+        raise InputError(out, f"is inside the latent store {latents.path}; choose a run directory outside it")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / METRICS_FILE).write_text("")
+    except OSError as e:
+        raise InputError(out, f"cannot write the run directory ({e.strerror or e})") from None
