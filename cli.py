@@ -59,17 +59,25 @@ def candidates(
 
 @command()
 def extract(
-    split: Annotated[str, opt("annotation split to extract (accumulates into --store)")],
+    split: Annotated[str | None, opt("annotation split to extract (accumulates into --store)")] = None,
     data_dir: DataDir = DEMO_DIR,
     store: Store = STORE,
     backbone: Backbone = "tiny",
     backbone_path: BackbonePath = None,
     images: Images = "demo",
     set_: Annotated[list[str] | None, opt("workers=N, device=cuda, dtype=fp32, batch_size=64, ...", "--set")] = None,
+    verify: Annotated[bool, opt("re-read every chunk of --store; list and mark the damaged ones")] = False,
 ) -> None:
     """Run the frozen VLM once over the split's candidate views and instructions; cache the latents in zarr."""
     from pipeline.store.extract import ExtractConfig, run_extract
 
+    if verify:
+        from pipeline.store.checksums import verify_store
+
+        typer.echo(verify_store(store).paragraph())
+        return
+    if split is None:
+        raise InputError("--split", "give the annotation split to extract (or --verify)")
     paths = dict(split=split, data_dir=data_dir, store=store, backbone_path=backbone_path)
     cfg = from_cli(ExtractConfig, set_, backbone=backbone, images=images, **paths)
     typer.echo(run_extract(cfg).paragraph())
