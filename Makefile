@@ -4,6 +4,9 @@ VENV    ?= .venv
 BIN     := $(VENV)/bin
 RUN     ?= runs/demo
 DEMO    ?= demo
+# the demo and the tests run under reproducible numerics (pipeline/common/numerics.py): the same bits on any
+# x86-64 machine; NUMERICS=native trades that for the machine's fastest kernels
+NUMERICS ?= reproducible
 
 .PHONY: setup demo test test-all lint format docs bench clean
 
@@ -20,10 +23,10 @@ setup: $(BIN)/navgpt2
 
 # demo world -> extract (all splits) -> train the policy -> evaluate on val_unseen
 demo: setup
-	$(BIN)/navgpt2 demo --world $(DEMO) --run $(RUN)
+	NAVGPT2_NUMERICS=$(NUMERICS) $(BIN)/navgpt2 demo --world $(DEMO) --run $(RUN)
 
 test: setup
-	$(BIN)/python -m pytest -q
+	NAVGPT2_NUMERICS=$(NUMERICS) $(BIN)/python -m pytest -q
 
 lint: setup
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import io
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +27,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from pipeline.common import numerics
 from pipeline.common.config import to_dict
 from pipeline.common.errors import InputError
 from pipeline.common.jsonio import atomic_write_bytes
@@ -44,6 +45,7 @@ class CheckpointMeta:
     store_identity: str
     d_model: int
     iteration: int
+    numerics: dict = field(default_factory=dict)  # `pipeline.common.numerics.record()` of the run ({} if older)
 
 
 def _metadata(cfg: TrainConfig, store: LatentStore, iteration: int) -> dict[str, str]:
@@ -55,6 +57,7 @@ def _metadata(cfg: TrainConfig, store: LatentStore, iteration: int) -> dict[str,
         "store_identity": store.identity,
         "d_model": store.d_model,
         "iteration": iteration,
+        "numerics": numerics.record(),
     }
     return {"navgpt2": json.dumps(meta, sort_keys=True)}
 
@@ -102,6 +105,7 @@ def write_config(run_dir: Path, cfg: TrainConfig, store: LatentStore) -> None:
             "store": str(store.path),
             "store_identity": store.identity,
             "d_model": store.d_model,
+            "numerics": numerics.record(),
         },
     )
 
@@ -122,7 +126,8 @@ def read_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], CheckpointM
         raise InputError(path, f"expected a {FORMAT} checkpoint, got {meta.get('format')!r}", field="format")
     try:
         cfg = saved_train_config(meta["train_config"], path)
-        info = CheckpointMeta(cfg, meta["store_identity"], int(meta["d_model"]), int(meta["iteration"]))
+        numbers = meta.get("numerics", {})
+        info = CheckpointMeta(cfg, meta["store_identity"], int(meta["d_model"]), int(meta["iteration"]), numbers)
     except (KeyError, ValueError) as e:
         raise InputError(path, f"checkpoint metadata is incomplete ({e})", field="__metadata__") from None
     return tensors, info

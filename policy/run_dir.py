@@ -13,6 +13,7 @@ from pathlib import Path
 
 import torch
 
+from pipeline.common import numerics
 from pipeline.common.config import to_dict
 from pipeline.common.errors import InputError
 from pipeline.common.jsonio import atomic_write_bytes
@@ -55,6 +56,11 @@ def resume_run(
     """Continue from last.opt.pt (weights, optimizer, RNG, loop); metrics lines after its iteration are dropped."""
     tensors, meta = read_weights(run_dir / LAST)
     check_store(run_dir / LAST, meta, latents)
+    trained, now = meta.numerics.get("mode"), numerics.mode()
+    if trained is not None and trained != now:  # another mode would continue the run with other bits
+        raise InputError(
+            run_dir / LAST, f"was trained under {numerics.ENV}={trained}; resume it under the same (now {now})"
+        )
     if dataclasses.replace(meta.train, iterations=cfg.iterations) != cfg:
         saved = to_dict(meta.train)
         diff = sorted(k for k, v in to_dict(cfg).items() if saved[k] != v and k != "iterations")

@@ -176,7 +176,7 @@ class TrainSummary:
 
 def _threads(cfg: TrainConfig) -> None:
     """cfg.threads, else OMP_NUM_THREADS (the usual way to share a node), else every core we may run on. The count
-    never changes the numbers (the loss pass has no thread-order-dependent op), only the speed."""
+    changes the last bits (ATen splits its reductions by thread), so checkpoints record it (`numerics.record`)."""
     env = os.environ.get("OMP_NUM_THREADS", "")
     n = cfg.threads or (int(env) if env.isdigit() and int(env) > 0 else len(os.sched_getaffinity(0)))
     if torch.get_num_threads() != n:

@@ -3,9 +3,16 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
+
+# the suite runs under reproducible numerics (fp32, one ISA per library), set before anything loads torch
+os.environ.setdefault("NAVGPT2_NUMERICS", "reproducible")
+from pipeline.common import numerics  # noqa: E402
+
+numerics.apply()
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"

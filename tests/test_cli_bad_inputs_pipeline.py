@@ -762,5 +762,5 @@ def test_reader_refuses_corrupt_chunk(tmp_path, tiny_backbone):
     chunk = store / "views" / "latents" / "c" / "0" / "0" / "0"
     chunk.write_bytes(chunk.read_bytes()[:100])
     st = LatentStore(store)
-    with pytest.raises(InputError, match="latents.zarr: corrupt chunk 0 of views"):
+    with pytest.raises(InputError, match=r"latents.zarr/views/latents: chunk \(0, 0, 0\): checksum mismatch"):
         st.view_latents([0])

@@ -77,7 +77,7 @@ def error_line(e: InputError | OSError) -> str:
 
 
 def command_boundary(fn):
-    """Run a command with INFO logging on stderr; an InputError or OS error (unwritable dir, full disk) becomes
+    """Run a command under the numerics `NAVGPT2_NUMERICS` asks for, with INFO logging on stderr; an InputError or OS error (unwritable dir, full disk) becomes
     `error: <file>: <what>` on stderr and exit code 2, never a traceback. The writes before it were atomic, so
     nothing is half-written."""
     import functools
@@ -86,8 +86,11 @@ def command_boundary(fn):
 
     @functools.wraps(fn)
     def run(*args, **kwargs):
+        from pipeline.common import numerics
+
         logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
         try:
+            numerics.apply()  # before anything loads torch (`pipeline.common.numerics`)
             return fn(*args, **kwargs)
         except (InputError, OSError) as e:
             print(f"error: {error_line(e)}", file=sys.stderr)

@@ -2,48 +2,41 @@
 
 The job is cut into units, one per zarr chunk (a chunk of view rows or of instruction-token rows). A unit is a
 pure function of the plan, so it can run in this process or on any dask worker, be re-run after a crash, and
-always write the same bytes into its own chunk: workers never share a chunk, so no locking is needed.
+always write the same bytes into its own chunk: workers never share a chunk, so units need no locking. One
+extraction at a time holds the store (`pipeline.store.lock`); a new store appears whole (`plan.create_store`).
 
 Order of writes (why a SIGKILL at any moment is safe):
 1. `_pending.json` (atomic) and the `pending` root attribute: from here on readers refuse the store;
 2. arrays resized and the key tables of the new rows written (idempotent);
 3. units whose `done` flag is unset are computed; each writes its chunk, then its flag (chunks are atomic);
 4. manifest updated and `pending` removed, then metadata consolidated.
-Re-running the same command finds `_pending.json`, redoes (2) and continues (3).
+Re-running the same command finds `_pending.json`, redoes (2) and continues (3), skipping every unit a killed
+run finished. The finished store, arrays and manifest, depends only on the inputs and the completed commands.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple
 
-import numpy as np
-
+from pipeline.common import numerics
 from pipeline.common.errors import InputError, check_int
 from pipeline.common.jsonio import atomic_write_json, read_json
 from pipeline.common.precision import default_compute_dtype
-from pipeline.r2r.candidates import viewpoint_candidates
 from pipeline.r2r.datadir import DataDir
-from pipeline.store.latents import (
-    IDENTITY_KEYS,
-    MANIFEST_FILE,
-    N_QUERY,
-    SCHEMA_VERSION,
-    STORAGE_DTYPE,
-    token_chunk_rows,
-    view_chunk_rows,
-)
+from pipeline.store.latents import IDENTITY_KEYS, MANIFEST_FILE, N_QUERY, SCHEMA_VERSION, STORAGE_DTYPE
+from pipeline.store.lock import LOCK_FILE, store_lock
+from pipeline.store.plan import create_store, make_plan, pending_units, split_views  # noqa: F401 (re-exported)
 from pipeline.store.provenance import backbone_fingerprint, code_version, file_sha256
 from pipeline.vlm.prompts import INSTRUCTION_TEMPLATE, VIEW_QUERY, view_prompt
 
 log = logging.getLogger(__name__)
 PENDING_FILE = "_pending.json"
-KEY_CHUNK = 1 << 16
 DTYPES = ("auto", "bf16", "fp32")
 WHERE = "extract config"  # what an InputError names; `pipeline.common.config.load` names the option
 
@@ -76,11 +69,6 @@ class ExtractConfig:
                 )
 
 
-class Unit(NamedTuple):
-    kind: str  # "views" | "tokens"
-    chunk: int
-
-
 @dataclass
 class ExtractSummary:
     split: str
@@ -94,6 +82,8 @@ class ExtractSummary:
     seconds: float
     units: int
     resumed: bool = False
+    skipped: int = 0  # planned units a killed run had finished (resume only)
+    repaired: int = 0  # damaged chunks (marked by `--verify`) this run rewrote
     notes: list[str] = field(default_factory=list)
 
     def paragraph(self) -> str:
@@ -101,41 +91,16 @@ class ExtractSummary:
         return (
             f"extract {self.split}: {self.new_views} new views and {self.new_instructions} new instructions "
             f"({self.new_tokens} tokens) in {self.seconds:.1f} s ({rate:.0f} views/s, {self.units} units"
-            f"{', resumed' if self.resumed else ''}); the store now holds {self.n_views} views and "
+            f"{f', resumed, {self.skipped} skipped as already done' if self.resumed else ''}"
+            f"{f', {self.repaired} damaged chunks rewritten' if self.repaired else ''}); the store now holds {self.n_views} views and "
             f"{self.n_instructions} instructions ({self.n_tokens} tokens), {self.store_bytes / 1e6:.1f} MB on disk."
         )
-
-
-def split_views(data: DataDir, split: str) -> list[tuple[str, str, int]]:
-    """(scan, viewpoint, view_index) of every distinct candidate view of every scan the split uses."""
-    scans = sorted({ep.scan for ep in data.episodes(split)})
-    keys = []
-    for scan in scans:
-        g = data.graph(scan)
-        for vp in g.viewpoints:
-            keys.extend((scan, vp, ix) for ix in sorted({c.view_index for c in viewpoint_candidates(g, vp)}))
-    return keys
 
 
 def _open_rw(path: Path):
     import zarr
 
     return zarr.open_group(path, mode="r+", use_consolidated=False)
-
-
-def _create_store(path: Path, d_model: int) -> None:
-    import zarr
-
-    g = zarr.open_group(path, mode="w-")
-    vc, tc = view_chunk_rows(d_model), token_chunk_rows(d_model)
-    g.create_array("views/latents", shape=(0, N_QUERY, d_model), chunks=(vc, N_QUERY, d_model), dtype=STORAGE_DTYPE)
-    for name, dtype in (("views/scan", str), ("views/viewpoint", str), ("instructions/instr_id", str)):
-        g.create_array(name, shape=(0,), chunks=(KEY_CHUNK,), dtype=dtype)
-    g.create_array("views/view_index", shape=(0,), chunks=(KEY_CHUNK,), dtype="uint8")
-    g.create_array("views/done", shape=(0,), chunks=(1,), dtype="uint8")
-    g.create_array("instructions/latents", shape=(0, d_model), chunks=(tc, d_model), dtype=STORAGE_DTYPE)
-    g.create_array("instructions/offsets", shape=(1,), chunks=(KEY_CHUNK,), dtype="int64")
-    g.create_array("instructions/done", shape=(0,), chunks=(1,), dtype="uint8")
 
 
 def resolved_dtype(cfg: ExtractConfig, old_manifest: dict | None) -> str:
@@ -147,13 +112,14 @@ def resolved_dtype(cfg: ExtractConfig, old_manifest: dict | None) -> str:
     return old if old in DTYPES[1:] else default_compute_dtype(cfg.device)
 
 
-def _identity(cfg: ExtractConfig, backbone_dir: Path, source_fp: dict) -> dict:
+def _identity(cfg: ExtractConfig, fingerprint: dict, source_fp: dict) -> dict:
     return {
         "schema_version": SCHEMA_VERSION,
-        "backbone": backbone_fingerprint(backbone_dir, cfg.backbone),
+        "backbone": fingerprint,
         "prompts": {"view": view_prompt(), "instruction": INSTRUCTION_TEMPLATE, "qformer_query": cfg.query_text},
         "compute_dtype": cfg.dtype,
         "image_source": source_fp,
+        "numerics": numerics.record(),  # not part of the identity: the same latents up to rounding
     }
 
 
@@ -167,82 +133,12 @@ def _check_identity(store: Path, old: dict, new: dict) -> None:
             )
 
 
-def _make_plan(cfg: ExtractConfig, data: DataDir, group, identity: dict, backbone_dir: Path) -> dict:
-    from pipeline.vlm.loading import instruction_token_counts
-
-    have_views = set(
-        zip(
-            group["views/scan"][:].tolist(),
-            group["views/viewpoint"][:].tolist(),
-            group["views/view_index"][:].tolist(),
-            strict=True,
-        )
-    )
-    have_instr = set(group["instructions/instr_id"][:].tolist())
-    new_views = [k for k in split_views(data, cfg.split) if k not in have_views]
-    new_instr = [(ep.instr_id, ep.instruction) for ep in data.episodes(cfg.split) if ep.instr_id not in have_instr]
-    lengths = instruction_token_counts(backbone_dir, [t for _, t in new_instr]) if new_instr else []
-    n_views0 = int(group["views/latents"].shape[0])
-    offsets0 = group["instructions/offsets"][:]
-    return {
-        "split": cfg.split,
-        "identity": identity,
-        "epoch": int((dict(group.attrs).get("manifest") or {}).get("extractions", 0)) + 1,
-        "views_before": n_views0,
-        "views": [list(k) for k in new_views],
-        "tokens_before": int(offsets0[-1]),
-        "instructions_before": len(offsets0) - 1,
-        "instructions": [[i, t, int(n)] for (i, t), n in zip(new_instr, lengths, strict=True)],
-    }
-
-
-def _pending_units(group, plan: dict) -> list[Unit]:
-    """Resize arrays, write the new rows' keys (idempotent) and list the units not yet done in this epoch.
-
-    A unit's `done` flag holds the epoch (extension number) that wrote it, so the chunk that already held rows
-    before this extension (flag = an older epoch) is redone for its new rows, and chunks finished before a
-    crash (flag = this epoch) are not.
-    """
-    v0, views = plan["views_before"], plan["views"]
-    t0, instr = plan["tokens_before"], plan["instructions"]
-    i0, epoch = plan["instructions_before"], plan["epoch"]
-    n_views = v0 + len(views)
-    n_tok = t0 + sum(n for _, _, n in instr)
-    lat, tok = group["views/latents"], group["instructions/latents"]
-    lat.resize((n_views, *lat.shape[1:]))
-    tok.resize((n_tok, tok.shape[1]))
-    for name, col in (("views/scan", 0), ("views/viewpoint", 1), ("views/view_index", 2)):
-        arr = group[name]
-        arr.resize((n_views,))
-        if views:
-            values = [k[col] for k in views]
-            arr[v0:n_views] = np.array(values, dtype=np.uint8) if col == 2 else np.array(values)
-    ids, offs = group["instructions/instr_id"], group["instructions/offsets"]
-    ids.resize((i0 + len(instr),))
-    offs.resize((i0 + len(instr) + 1,))
-    if instr:
-        ids[i0:] = np.array([i for i, _, _ in instr])
-        offs[i0 + 1 :] = t0 + np.cumsum([n for _, _, n in instr])
-    units = []
-    for kind, done, lo, hi, cs in (
-        ("views", "views/done", v0, n_views, lat.chunks[0]),
-        ("tokens", "instructions/done", t0, n_tok, tok.chunks[0]),
-    ):
-        flags = group[done]
-        n_chunks = -(-hi // cs)
-        flags.resize((n_chunks,))
-        if hi > lo:
-            state = flags[:]
-            units.extend(Unit(kind, c) for c in range(lo // cs, n_chunks) if state[c] != epoch)
-    return units
-
-
 def _remove_stale_partials(store: Path) -> None:
-    """Delete the temporary files (`KEY.<uuid>.partial`) zarr's LocalStore writes before its atomic rename, which a
-    writer killed mid-write leaves behind: without this a resumed store held one more (empty) file than an
-    uninterrupted one. Called at finalize, while the store is still pending and every unit has finished, so no
-    write is in flight."""
-    for path in store.rglob("*.partial"):
+    """Delete the temporary files a writer killed mid-write leaves behind: zarr's LocalStore's `KEY.<uuid>.partial`
+    and `atomic_write_json`'s `.NAME.<random>.tmp` (the plan, the manifest); without this a resumed store held more
+    files than an uninterrupted one. Called at finalize, while the store is still pending and every unit has
+    finished, so no write is in flight."""
+    for path in [*store.rglob("*.partial"), *store.glob(".*.tmp")]:
         path.unlink(missing_ok=True)
 
 
@@ -284,7 +180,8 @@ def _finalize(
 
 
 def run_extract(cfg: ExtractConfig) -> ExtractSummary:
-    from pipeline.store.units import WorkerContext, run_units, source_fingerprint
+    """Extract `cfg.split` into `cfg.store` (created if absent) under the store's writer lock; a full disk is one
+    InputError, after which the store is pending and the same command resumes it."""
     from pipeline.vlm.presets import resolve_backbone
 
     t_start = time.perf_counter()
@@ -294,13 +191,31 @@ def run_extract(cfg: ExtractConfig) -> ExtractSummary:
     store = cfg.store
     if store.exists() and not (store / "zarr.json").is_file():
         raise InputError(store, "exists but is not a zarr store; choose another --store")
-    group = _open_rw(store) if store.exists() else None
-    old_manifest = dict(group.attrs).get("manifest") if group is not None else None
+    from pipeline.store.units import source_fingerprint
+
+    fingerprint = backbone_fingerprint(backbone_dir, cfg.backbone)
+    source_fp = source_fingerprint(cfg.images, cfg.data_dir)  # validates --images before the store is touched
+    try:
+        if not store.exists():
+            create_store(store, fingerprint["d_model"])
+        with store_lock(store):
+            return _extract_locked(cfg, data, backbone_dir, (fingerprint, source_fp), t_start)
+    except OSError as e:
+        if e.errno != errno.ENOSPC:
+            raise
+        raise InputError(
+            store, "no space left on device; free some and re-run the same command to resume (finished units are kept)"
+        ) from None
+
+
+def _extract_locked(cfg: ExtractConfig, data: DataDir, backbone_dir: Path, fps: tuple[dict, dict], t_start: float):
+    from pipeline.store.units import WorkerContext, run_units
+
+    store = cfg.store
+    group = _open_rw(store)
+    old_manifest = dict(group.attrs).get("manifest")
     cfg = dataclasses.replace(cfg, dtype=resolved_dtype(cfg, old_manifest))
-    identity = _identity(cfg, backbone_dir, source_fingerprint(cfg.images, cfg.data_dir))
-    if group is None:
-        _create_store(store, identity["backbone"]["d_model"])
-        group = _open_rw(store)
+    identity = _identity(cfg, *fps)
     if old_manifest:
         _check_identity(store, old_manifest, identity)
     pending_path = store / PENDING_FILE
@@ -313,10 +228,10 @@ def run_extract(cfg: ExtractConfig) -> ExtractSummary:
                 f"an interrupted extraction of split {plan.get('split')!r} with other settings; re-run that command first",
             )
     else:
-        plan = _make_plan(cfg, data, group, identity, backbone_dir)
+        plan = make_plan(cfg.split, data, group, identity, backbone_dir)
         atomic_write_json(pending_path, plan, indent=None)
         group.attrs["pending"] = cfg.split
-    units = _pending_units(group, plan)
+    units, skipped = pending_units(group, plan)
     ctx = WorkerContext(
         store=str(store),
         backbone_dir=str(backbone_dir),
@@ -340,8 +255,10 @@ def run_extract(cfg: ExtractConfig) -> ExtractSummary:
         n_views=int(g["views/latents"].shape[0]),
         n_instructions=int(g["instructions/instr_id"].shape[0]),
         n_tokens=int(g["instructions/latents"].shape[0]),
-        store_bytes=sum(p.stat().st_size for p in store.rglob("*") if p.is_file()),
+        store_bytes=sum(p.stat().st_size for p in store.rglob("*") if p.is_file() and p.name != LOCK_FILE),
         seconds=time.perf_counter() - t_start,
         units=len(units),
         resumed=resumed,
+        skipped=skipped,
+        repaired=sum(len(v) for v in plan.get("repair", {}).values()),
     )

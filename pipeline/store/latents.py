@@ -17,7 +17,8 @@ small and float16's 10 mantissa bits keep 8x more precision than bfloat16's 7 at
 
 While an extraction is under way the root attributes hold `pending`; `LatentStore.open` refuses such a store,
 so a half-written store is never read as valid. zarr's LocalStore writes every chunk atomically (temp file +
-rename), so a chunk is either absent or whole.
+rename), so a chunk is either absent or whole; each chunk of a store made by this version ends in a CRC32C
+(`pipeline.store.checksums`), so one damaged on disk is an InputError naming the array and chunk, not numbers.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.common.errors import InputError
+from pipeline.store.checksums import chunk_error
 
 SCHEMA_VERSION = 1
 N_QUERY = 32
@@ -88,6 +90,8 @@ class LatentStore:
                 "an extraction into this store was interrupted; re-run the same `navgpt2 extract` command to finish it",
             )
         self.manifest: dict[str, Any] = attrs.get("manifest") or {}
+        if not self.manifest:  # created, then the first extraction was interrupted before its plan was written
+            raise InputError(self.path, "holds no finished extraction (interrupted); re-run `navgpt2 extract`")
         if self.manifest.get("schema_version") != SCHEMA_VERSION:
             raise InputError(
                 self.path,
@@ -136,10 +140,8 @@ class LatentStore:
         cs = arr.chunks[0]
         try:
             block = np.asarray(arr[c * cs : (c + 1) * cs])
-        except Exception as e:
-            raise InputError(
-                self.path, f"corrupt chunk {c} of {name} ({type(e).__name__}); re-extract the store"
-            ) from None
+        except Exception as e:  # a checksum mismatch (ValueError) or an undecodable chunk of an older store
+            raise chunk_error(self.path, arr, (c,) + (0,) * (arr.ndim - 1), e) from None
         self._cache[key] = block
         self._cached += block.nbytes
         while self._cached > self._cache_bytes and len(self._cache) > 1:

@@ -17,8 +17,9 @@ import numpy as np
 from pipeline.common.errors import InputError
 from pipeline.common.jsonio import atomic_write_json
 from pipeline.r2r.datadir import DataDir
-from pipeline.store.extract import _create_store, _open_rw, split_views
+from pipeline.store.extract import _open_rw
 from pipeline.store.latents import MANIFEST_FILE, N_QUERY, SCHEMA_VERSION, STORAGE_DTYPE
+from pipeline.store.plan import create_store, split_views
 
 log = logging.getLogger(__name__)
 EXTRA_TOKENS = 3  # a tokenizer splits words into a few more pieces than whitespace does
@@ -60,7 +61,7 @@ def write_random_store(
     for ep in episodes:
         instructions.setdefault(ep.instr_id, _token_count(ep.instruction, tokens_per_instruction))
     keys = list(views)
-    _create_store(path, d_model)
+    create_store(path, d_model)
     g = _open_rw(path)
     n_views, n_tokens = len(keys), sum(instructions.values())
     g["views/latents"].resize((n_views, N_QUERY, d_model))

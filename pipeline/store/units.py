@@ -17,10 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.common import numerics
 from pipeline.common.errors import InputError
 from pipeline.common.jsonio import read_json
 from pipeline.r2r.candidates import viewpoint_candidates
 from pipeline.r2r.datadir import DataDir
+from pipeline.store.checksums import chunk_error
 
 log = logging.getLogger(__name__)
 
@@ -104,13 +106,14 @@ class ViewInputs:
     features: bool  # True: `batches` hold precomputed ViT features
 
 
-def load_view_inputs(ctx: WorkerContext, chunk: int) -> ViewInputs:
-    (model, source, data), plan = _worker_state(ctx), _plan(ctx)
-    lat = _open(ctx)["views/latents"]
-    cs = lat.chunks[0]
-    lo = max(chunk * cs, plan["views_before"])
-    hi = min((chunk + 1) * cs, lat.shape[0])
-    keys = [tuple(k) for k in plan["views"][lo - plan["views_before"] : hi - plan["views_before"]]]
+def load_view_inputs(ctx: WorkerContext, chunk: int, lo: int) -> ViewInputs:
+    """The inputs of view rows `lo` .. the chunk's end, keyed by the store's key arrays (written before any unit)."""
+    model, source, data = _worker_state(ctx)
+    g = _open(ctx)
+    lat = g["views/latents"]
+    hi = min((chunk + 1) * lat.chunks[0], lat.shape[0])
+    cols = (g["views/scan"][lo:hi], g["views/viewpoint"][lo:hi], g["views/view_index"][lo:hi])
+    keys = [(str(s), str(v), int(i)) for s, v, i in zip(*cols, strict=True)]
     pixels, feats = [], []
     k = 0
     while k < len(keys):
@@ -156,19 +159,19 @@ def write_view_unit(ctx: WorkerContext, inputs: ViewInputs) -> int:
     return inputs.hi - inputs.lo
 
 
-def _token_unit(ctx: WorkerContext, chunk: int) -> int:
+def _token_unit(ctx: WorkerContext, chunk: int, lo: int) -> int:
+    """Token rows `lo` .. the chunk's end: every instruction overlapping them, in batches from the first one."""
     (model, _, _), plan = _worker_state(ctx), _plan(ctx)
     g = _open(ctx)
     tok = g["instructions/latents"]
-    cs = tok.chunks[0]
-    t0 = plan["tokens_before"]
-    lo = max(chunk * cs, t0)
-    hi = min((chunk + 1) * cs, tok.shape[0])
-    instr = plan["instructions"]
-    starts = t0 + np.concatenate([[0], np.cumsum([n for _, _, n in instr])])  # [n_new + 1]
+    hi = min((chunk + 1) * tok.chunks[0], tok.shape[0])
+    starts = g["instructions/offsets"][:]  # [n_instr + 1]
     first = int(np.searchsorted(starts, lo, side="right")) - 1
     last = int(np.searchsorted(starts, hi, side="left"))
-    todo = instr[first:last]
+    texts = {i: t for i, t, _ in plan["instructions"]} | plan.get("repair_texts", {})
+    ids = [str(i) for i in g["instructions/instr_id"][first:last]]
+    instr = [(i, texts[i], int(starts[first + k + 1] - starts[first + k])) for k, i in enumerate(ids)]
+    todo = instr
     rows = []
     for b in range(0, len(todo), ctx.batch_size):
         part = todo[b : b + ctx.batch_size]
@@ -187,10 +190,17 @@ def _token_unit(ctx: WorkerContext, chunk: int) -> int:
 
 def run_unit(unit, ctx: WorkerContext, inputs: ViewInputs | None = None) -> int:
     """Compute and write one unit; returns the number of views it wrote (0 for token units). A view unit's
-    inputs may come already loaded (`_pipelined`), else they are loaded here."""
-    if unit.kind != "views":
-        return _token_unit(ctx, unit.chunk)
-    return write_view_unit(ctx, inputs if inputs is not None else load_view_inputs(ctx, unit.chunk))
+    inputs may come already loaded (`_pipelined`), else they are loaded here. Rewriting part of a chunk reads it
+    first: a damaged one is the one-line `chunk_error`."""
+    try:
+        if unit.kind != "views":
+            return _token_unit(ctx, unit.chunk, unit.lo)
+        return write_view_unit(ctx, inputs if inputs is not None else load_view_inputs(ctx, unit.chunk, unit.lo))
+    except ValueError as e:
+        if "checksum" not in str(e):
+            raise
+        arr = _open(ctx)["views/latents" if unit.kind == "views" else "instructions/latents"]
+        raise chunk_error(ctx.store, arr, (unit.chunk,) + (0,) * (arr.ndim - 1), e) from None
 
 
 def _dask_unit(unit, ctx: WorkerContext) -> int:
@@ -224,8 +234,18 @@ def run_units(units, ctx: WorkerContext, *, workers: int, scheduler: str | None,
             bar.update(task, advance=1, rate=f"{done_views / max(time.perf_counter() - t0, 1e-9):.0f} views/s")
 
         if workers == 0 and scheduler is None:
-            for n_views in _pipelined(units, ctx):
-                tick(n_views)
+            import torch
+
+            # reproducible numerics: the model runs on one thread, as a dask worker does, on any machine (the
+            # thread count changes the last bits of the latents)
+            threads = torch.get_num_threads()
+            if numerics.mode() == "reproducible":
+                torch.set_num_threads(1)
+            try:
+                for n_views in _pipelined(units, ctx):
+                    tick(n_views)
+            finally:
+                torch.set_num_threads(threads)
             return
         from dask.distributed import Client, LocalCluster, as_completed
 
@@ -265,13 +285,17 @@ def _pipelined(units, ctx: WorkerContext):
     torch.set_num_threads(max(1, threads - 1) if views else threads)
     try:
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="load-views") as pool:
-            ahead = pool.submit(load_view_inputs, ctx, views[0].chunk) if views else None
+            ahead = pool.submit(load_view_inputs, ctx, views[0].chunk, views[0].lo) if views else None
             for u in units:  # token units need no loading: they run while the first view unit loads
                 if u.kind != "views":
                     yield run_unit(u, ctx)
             for i in range(len(views)):
                 inputs = ahead.result()
-                ahead = pool.submit(load_view_inputs, ctx, views[i + 1].chunk) if i + 1 < len(views) else None
+                ahead = (
+                    pool.submit(load_view_inputs, ctx, views[i + 1].chunk, views[i + 1].lo)
+                    if i + 1 < len(views)
+                    else None
+                )
                 yield run_unit(views[i], ctx, inputs)
     finally:
         torch.set_num_threads(threads)

@@ -39,6 +39,18 @@ import zarr
 import pipeline.store.extract as ex
 import pipeline.store.units as eu
 
+log_path = os.environ.get("NAVGPT2_TEST_UNIT_LOG")
+if log_path:  # every unit's start and end, appended by whichever run computes it
+    real_unit = eu.run_unit
+    def logged(unit, ctx, *inputs):
+        with open(log_path, "a") as f:
+            f.write(f"start {unit.kind} {unit.chunk}\n")
+        n = real_unit(unit, ctx, *inputs)
+        with open(log_path, "a") as f:
+            f.write(f"end {unit.kind} {unit.chunk}\n")
+        return n
+    eu.run_unit = logged
+
 if mode == "run_units":  # plan written and arrays resized, no unit run
     eu.run_units = lambda *a, **k: die()
 elif mode == "after_units":  # k whole units (chunk + flag) written
@@ -83,6 +95,25 @@ elif mode == "manifest_write":  # finalize: attributes final, manifest.json not 
             die()
         return real_write(path, obj, **kw)
     ex.atomic_write_json = write
+elif mode == "create":  # a first extraction: the store's k-th array created, the others not
+    from zarr.core.group import Group
+    real_create, made = Group.create_array, [0]
+    def create_array(self, *a, **k):
+        made[0] += 1
+        if made[0] > int(arg):
+            die()
+        return real_create(self, *a, **k)
+    Group.create_array = create_array
+elif mode == "tmp_json":  # inside an atomic JSON write: the temporary file written, not yet renamed
+    import pipeline.common.jsonio as jio
+    real_replace = jio.os.replace
+    def replace(src, dst):
+        if str(dst).endswith(arg):
+            die()
+        return real_replace(src, dst)
+    jio.os.replace = replace
+elif mode == "none":
+    pass
 elif mode == "consolidate":  # finalize: manifest.json written, metadata not consolidated, _pending.json kept
     zarr.consolidate_metadata = lambda *a, **k: die()
 else:
@@ -261,3 +292,75 @@ def test_killed_dask_run_then_rerun_is_byte_identical(world, tiny_backbone, refe
     _run(train)
     _run(_args(world, store, tiny_backbone, "val_seen"))
     assert _tree(store) == reference
+
+
+def _log(path: Path) -> list[tuple[str, str, int]]:
+    return (
+        [(w[0], w[1], int(w[2])) for w in (ln.split() for ln in path.read_text().splitlines())] if path.exists() else []
+    )
+
+
+def _killed_logged(args: list[str], at: str, log: Path) -> None:
+    r = subprocess.run(
+        [sys.executable, "-c", _BOOT, *args],
+        cwd=REPO,
+        env=_env(NAVGPT2_TEST_KILL_AT=at, NAVGPT2_TEST_UNIT_LOG=str(log)),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    return r
+
+
+def _kill_then_finish(args, store, tmp_path, rng, n_units, first_kills=()) -> list[int]:
+    """Kill the command at seeded random moments until every unit is done, then run it to the end. Asserts that
+    no run computes a unit a killed predecessor finished; returns the units left done after each kill."""
+    finished: set[tuple[str, int]] = set()
+    skipped_after_kill = []
+    kills = list(first_kills)
+    for k in range(4):
+        log = tmp_path / f"{args[2]}.{len(skipped_after_kill)}.log"
+        left = n_units - len(finished)
+        if k < len(kills):
+            at = kills[k]
+        elif left and rng.random() < 0.5:
+            at = f"after_units:{int(rng.integers(1, left + 1))}"
+        elif left:
+            at = f"timer:{rng.uniform(0.05, 1.5):.2f}"
+        else:
+            at = "tmp_json:manifest.json"
+        r = _killed_logged(args, at, log)
+        assert r.returncode == -signal.SIGKILL, f"{at}: rc {r.returncode}\n{r.stderr[-3000:]}"
+        _assert_refused(store)
+        events = _log(log)
+        started = {(kd, c) for e, kd, c in events if e == "start"}
+        assert not started & finished, f"{at}: recomputed {started & finished}"
+        finished |= {(kd, c) for e, kd, c in events if e == "end"}
+        skipped_after_kill.append(len(finished))
+    log = tmp_path / f"{args[2]}.final.log"
+    r = subprocess.run(
+        [sys.executable, "-c", _BOOT, *args],
+        cwd=REPO,
+        env=_env(NAVGPT2_TEST_KILL_AT="none", NAVGPT2_TEST_UNIT_LOG=str(log)),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert not {(kd, c) for e, kd, c in _log(log)} & finished
+    assert f"resumed, {len(finished)} skipped as already done" in r.stdout
+    return skipped_after_kill
+
+
+def test_random_kills_never_redo_finished_units_and_end_identical(world, tiny_backbone, reference, tmp_path):
+    """Kills at seeded random moments of a first extraction (store creation included) and of an extension, plus
+    one inside an atomic JSON write: no finished unit is recomputed, and the store equals the uninterrupted one."""
+    rng = np.random.default_rng(33)
+    store = tmp_path / "latents.zarr"
+    train, val = _args(world, store, tiny_backbone, "train"), _args(world, store, tiny_backbone, "val_seen")
+    first = (f"create:{int(rng.integers(1, 9))}", "tmp_json:_pending.json")
+    skipped_train = _kill_then_finish(train, store, tmp_path, rng, 3, first)
+    skipped_val = _kill_then_finish(val, store, tmp_path, rng, 3)
+    print(f"units done (skipped by the next run) after each kill: train {skipped_train}, val_seen {skipped_val}")
+    assert _tree(store) == reference
+    assert not list(tmp_path.glob(".latents.zarr.creating-*"))

@@ -1,0 +1,194 @@
+"""What an extraction computes: the store's empty layout, the plan of new rows, and the units still to run.
+
+A plan (written to `_pending.json` before any array changes) holds the split, the store identity, the epoch (the
+number of completed extractions + 1), the rows present before it and the keys and texts of the new rows, and the
+chunks marked damaged (`done` flag 0, see `pipeline.store.checksums.verify_store`) that it rewrites. A resumed run
+reads the same plan, so it computes the same units and skips the ones a killed predecessor finished.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from pipeline.common.errors import InputError
+from pipeline.r2r.candidates import viewpoint_candidates
+from pipeline.r2r.datadir import DataDir
+from pipeline.store.checksums import compressors
+from pipeline.store.latents import N_QUERY, STORAGE_DTYPE, token_chunk_rows, view_chunk_rows
+
+KEY_CHUNK = 1 << 16
+
+
+class Unit(NamedTuple):
+    kind: str  # "views" | "tokens"
+    chunk: int
+    lo: int  # first row it computes: the chunk's start, or the plan's first new row inside it
+
+
+def split_views(data: DataDir, split: str) -> list[tuple[str, str, int]]:
+    """(scan, viewpoint, view_index) of every distinct candidate view of every scan the split uses."""
+    scans = sorted({ep.scan for ep in data.episodes(split)})
+    keys = []
+    for scan in scans:
+        g = data.graph(scan)
+        for vp in g.viewpoints:
+            keys.extend((scan, vp, ix) for ix in sorted({c.view_index for c in viewpoint_candidates(g, vp)}))
+    return keys
+
+
+def create_store(path: Path, d_model: int) -> None:
+    """The empty store, built beside `path` and renamed into place: it appears whole or not at all. If another
+    process created `path` first, its store is kept."""
+    import zarr
+
+    from pipeline.store.lock import pid_alive
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for old in path.parent.glob(f".{path.name}.creating-*"):  # left by a creator killed before its rename
+        pid = old.name.rpartition("-")[2]
+        if pid.isdigit() and not pid_alive(int(pid)):
+            shutil.rmtree(old, ignore_errors=True)
+    tmp = path.parent / f".{path.name}.creating-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    g = zarr.open_group(tmp, mode="w-")
+    vc, tc, comp = view_chunk_rows(d_model), token_chunk_rows(d_model), compressors()
+    g.create_array(
+        "views/latents",
+        shape=(0, N_QUERY, d_model),
+        chunks=(vc, N_QUERY, d_model),
+        dtype=STORAGE_DTYPE,
+        compressors=comp,
+    )
+    for name, dtype in (("views/scan", str), ("views/viewpoint", str), ("instructions/instr_id", str)):
+        g.create_array(name, shape=(0,), chunks=(KEY_CHUNK,), dtype=dtype, compressors=comp)
+    g.create_array("views/view_index", shape=(0,), chunks=(KEY_CHUNK,), dtype="uint8", compressors=comp)
+    g.create_array("views/done", shape=(0,), chunks=(1,), dtype="uint8", compressors=comp)
+    g.create_array(
+        "instructions/latents", shape=(0, d_model), chunks=(tc, d_model), dtype=STORAGE_DTYPE, compressors=comp
+    )
+    g.create_array("instructions/offsets", shape=(1,), chunks=(KEY_CHUNK,), dtype="int64", compressors=comp)
+    g.create_array("instructions/done", shape=(0,), chunks=(1,), dtype="uint8", compressors=comp)
+    try:
+        os.rename(tmp, path)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if not (path / "zarr.json").is_file():
+            raise
+
+
+def _damaged(group, name: str, n_rows: int, cs: int) -> list[int]:
+    """Chunks holding rows below `n_rows` whose flag is 0: marked damaged by `--verify`."""
+    flags = group[name][:]
+    return [c for c in range(min(len(flags), -(-n_rows // cs))) if flags[c] == 0]
+
+
+def _repair_texts(group, data: DataDir, splits: list[str], chunks: list[int], cs: int) -> dict[str, str]:
+    """Instruction texts of every instruction overlapping the token chunks to repair, from the store's splits."""
+    if not chunks:
+        return {}
+    offsets, ids = group["instructions/offsets"][:], group["instructions/instr_id"][:]
+    want = set()
+    for c in chunks:
+        first = int(np.searchsorted(offsets, c * cs, side="right")) - 1
+        last = int(np.searchsorted(offsets, (c + 1) * cs, side="left"))
+        want.update(str(i) for i in ids[first:last])
+    texts = {ep.instr_id: ep.instruction for s in splits for ep in data.episodes(s) if ep.instr_id in want}
+    missing = sorted(want - set(texts))
+    if missing:
+        raise InputError(
+            group.store.root,
+            f"cannot recompute damaged token chunks: instruction {missing[0]} is in no split of the data dir",
+        )
+    return texts
+
+
+def make_plan(split: str, data: DataDir, group, identity: dict, backbone_dir: Path) -> dict:
+    from pipeline.vlm.loading import instruction_token_counts
+
+    have_views = set(
+        zip(
+            group["views/scan"][:].tolist(),
+            group["views/viewpoint"][:].tolist(),
+            group["views/view_index"][:].tolist(),
+            strict=True,
+        )
+    )
+    have_instr = set(group["instructions/instr_id"][:].tolist())
+    new_views = [k for k in split_views(data, split) if k not in have_views]
+    new_instr = [(ep.instr_id, ep.instruction) for ep in data.episodes(split) if ep.instr_id not in have_instr]
+    lengths = instruction_token_counts(backbone_dir, [t for _, t in new_instr]) if new_instr else []
+    n_views0 = int(group["views/latents"].shape[0])
+    offsets0 = group["instructions/offsets"][:]
+    manifest = dict(group.attrs).get("manifest") or {}
+    repair = {
+        "views": _damaged(group, "views/done", n_views0, group["views/latents"].chunks[0]),
+        "tokens": _damaged(group, "instructions/done", int(offsets0[-1]), group["instructions/latents"].chunks[0]),
+    }
+    texts = _repair_texts(
+        group, data, manifest.get("splits", []), repair["tokens"], group["instructions/latents"].chunks[0]
+    )
+    return {
+        "split": split,
+        "identity": identity,
+        "epoch": int(manifest.get("extractions", 0)) + 1,
+        "views_before": n_views0,
+        "views": [list(k) for k in new_views],
+        "tokens_before": int(offsets0[-1]),
+        "instructions_before": len(offsets0) - 1,
+        "instructions": [[i, t, int(n)] for (i, t), n in zip(new_instr, lengths, strict=True)],
+        "repair": repair,
+        "repair_texts": texts,
+    }
+
+
+def pending_units(group, plan: dict) -> tuple[list[Unit], int]:
+    """Resize arrays, write the new rows' keys (idempotent), and list the units not yet done in this epoch, with
+    the number of planned units skipped because their flag already holds this epoch (finished by a killed run).
+
+    A unit's `done` flag holds the epoch (extension number) that wrote it, so the chunk that already held rows
+    before this extension (flag = an older epoch) is redone for its new rows, and chunks finished before a
+    crash (flag = this epoch) are not. A chunk to repair is recomputed from its first row.
+    """
+    v0, views = plan["views_before"], plan["views"]
+    t0, instr = plan["tokens_before"], plan["instructions"]
+    i0, epoch = plan["instructions_before"], plan["epoch"]
+    repair = plan.get("repair", {})
+    n_views = v0 + len(views)
+    n_tok = t0 + sum(n for _, _, n in instr)
+    lat, tok = group["views/latents"], group["instructions/latents"]
+    lat.resize((n_views, *lat.shape[1:]))
+    tok.resize((n_tok, tok.shape[1]))
+    for name, col in (("views/scan", 0), ("views/viewpoint", 1), ("views/view_index", 2)):
+        arr = group[name]
+        arr.resize((n_views,))
+        if views:
+            values = [k[col] for k in views]
+            arr[v0:n_views] = np.array(values, dtype=np.uint8) if col == 2 else np.array(values)
+    ids, offs = group["instructions/instr_id"], group["instructions/offsets"]
+    ids.resize((i0 + len(instr),))
+    offs.resize((i0 + len(instr) + 1,))
+    if instr:
+        ids[i0:] = np.array([i for i, _, _ in instr])
+        offs[i0 + 1 :] = t0 + np.cumsum([n for _, _, n in instr])
+    units, skipped = [], 0
+    for kind, done, lo, hi, cs in (
+        ("views", "views/done", v0, n_views, lat.chunks[0]),
+        ("tokens", "instructions/done", t0, n_tok, tok.chunks[0]),
+    ):
+        flags = group[done]
+        n_chunks = -(-hi // cs)
+        flags.resize((n_chunks,))
+        fixes = set(repair.get(kind, []))
+        chunks = sorted(fixes | set(range(lo // cs, n_chunks) if hi > lo else ()))
+        state = flags[:]
+        for c in chunks:
+            if state[c] == epoch:
+                skipped += 1
+            else:
+                units.append(Unit(kind, c, c * cs if c in fixes else max(c * cs, lo)))
+    return units, skipped
