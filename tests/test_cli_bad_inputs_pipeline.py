@@ -469,6 +469,73 @@ def _(root, bb):
     )
 
 
+# ---------------------------------------------------------------- output directories (tune-qformer, pretrain-tiny)
+
+
+def _tune(root: Path, bb: Path, out: Path, keyword: str, data: Path | None = None) -> Case:
+    data = data or _line(root)
+    args = ["tune-qformer", "--out", str(out), "--data-dir", str(data), "--backbone", str(bb)]
+    return Case(args, str(out), keyword, out / "navgpt2_stage1.json")
+
+
+def _pretrain(out: Path, keyword: str, *extra: str) -> Case:
+    return Case(["pretrain-tiny", "--out", str(out), *extra], str(out), keyword, out / "navgpt2_backbone.json")
+
+
+@case("out_tune_foreign_dir")
+def _(root, bb):
+    _dump(root / "out" / "notes.json", {"mine": 1})
+    return _tune(root, bb, root / "out", "non-empty directory without navgpt2_stage1.json")
+
+
+@case("out_tune_is_data_dir")
+def _(root, bb):
+    data = _line(root)
+    return _tune(root, bb, data, "overlaps the input", data=data)
+
+
+@case("out_tune_inside_data_dir")
+def _(root, bb):
+    data = _line(root)
+    return _tune(root, bb, data / "stage1", "overlaps the input", data=data)
+
+
+@case("out_tune_holds_data_dir")
+def _(root, bb):
+    data = _line(root)
+    return _tune(root, bb, root, "overlaps the input", data=data)
+
+
+@case("out_tune_is_a_file")
+def _(root, bb):
+    (root / "stage1").write_text("x")
+    return _tune(root, bb, root / "stage1", "not a directory")
+
+
+@case("out_tune_other_commands_output")
+def _(root, bb):
+    _dump(root / "out" / "navgpt2_backbone.json", {"pretrain": {}})
+    return _tune(root, bb, root / "out", "without navgpt2_stage1.json")
+
+
+@case("out_pretrain_foreign_dir")
+def _(root, bb):
+    _dump(root / "out" / "notes.json", {"mine": 1})
+    return _pretrain(root / "out", "without navgpt2_backbone.json")
+
+
+@case("out_pretrain_is_eval_dir")
+def _(root, bb):
+    data = _line(root)
+    return _pretrain(data, "overlaps the input", "--eval-data-dir", str(data))
+
+
+@case("out_pretrain_is_a_file")
+def _(root, bb):
+    (root / "tiny").write_text("x")
+    return _pretrain(root / "tiny", "not a directory")
+
+
 # ---------------------------------------------------------------- stores (navgpt2 extract)
 
 

@@ -21,8 +21,6 @@ import hashlib
 import json
 import logging
 import os
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -193,15 +191,13 @@ def _trainable(model) -> list[tuple[str, torch.nn.Parameter]]:
 
 
 def _write_output(out_dir: Path, vlm, base_dir: Path, manifest: dict) -> None:
-    """base reference + tuned tensors + manifest, written to a temp dir and renamed (never half a backbone)."""
+    """base reference + tuned tensors + manifest, swapped in whole by `replace_dir` (never half a backbone)."""
     from safetensors.torch import save_file
 
     from pipeline.store.provenance import STAGE1_FILE
-    from pipeline.vlm.backbone_dir import STAGE1_WEIGHTS, weights_digest
+    from pipeline.vlm.backbone_dir import STAGE1_WEIGHTS, replace_dir, weights_digest
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}."))
-    try:
+    def write(tmp: Path) -> None:
         save_file({n: p.detach().float().contiguous() for n, p in _trainable(vlm.model)}, tmp / STAGE1_WEIGHTS)
         repo = Path(__file__).resolve().parents[2]
         ref = (
@@ -211,16 +207,8 @@ def _write_output(out_dir: Path, vlm, base_dir: Path, manifest: dict) -> None:
         )
         meta = {"base": {"path": ref, "weights_hash": weights_digest(base_dir)}, **manifest}
         (tmp / STAGE1_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
-        for p in (tmp / STAGE1_WEIGHTS, tmp / STAGE1_FILE):
-            with open(p, "rb") as f:
-                os.fsync(f.fileno())
-        old = out_dir.with_name(f".{out_dir.name}.old")
-        if out_dir.exists():
-            os.rename(out_dir, old)
-        os.rename(tmp, out_dir)
-        shutil.rmtree(old, ignore_errors=True)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+
+    replace_dir(out_dir, write, STAGE1_FILE)
 
 
 def tune_qformer(
@@ -232,11 +220,18 @@ def tune_qformer(
     backbone_path: str | Path | None = None,
     echo=print,
 ) -> dict:
-    """Run stage 1; write the best epoch's backbone directory to `out_dir`; return the manifest."""
+    """Run stage 1; write the best epoch's backbone directory to `out_dir`; return the manifest. `out_dir` must be
+    new, empty or an earlier stage-1 output, apart from the inputs (`check_out_dir`), else InputError up front."""
+    from pipeline.store.provenance import STAGE1_FILE
     from pipeline.store.units import make_source
     from pipeline.vlm import backbone as vlm_mod
+    from pipeline.vlm.backbone_dir import check_out_dir
 
     data_dir, out_dir = Path(data_dir), Path(out_dir)
+    image_dir = Path(images) if images != "demo" else None
+    check_out_dir(out_dir, STAGE1_FILE, [data_dir, backbone_path, image_dir])
+    base_dir = vlm_mod.resolve_backbone(backbone, backbone_path)
+    check_out_dir(out_dir, STAGE1_FILE, [base_dir])
     data = DataDir(data_dir)
     train = read_stage1_records(find_records_file(data_dir, TRAIN_FILES), data.has_scan)
     val = read_stage1_records(find_records_file(data_dir, VAL_FILES), data.has_scan)
@@ -245,7 +240,6 @@ def tune_qformer(
         train = [train[i] for i in sorted(rng.choice(len(train), min(cfg.train_limit, len(train)), replace=False))]
     if cfg.val_limit:
         val = val[: cfg.val_limit]
-    base_dir = vlm_mod.resolve_backbone(backbone, backbone_path)
     vlm = vlm_mod.FrozenVLM.load(base_dir, name=backbone)
     if vlm.stage1_of is not None:
         raise InputError(base_dir, "is already a stage-1 backbone; tune its base instead")

@@ -219,13 +219,16 @@ def pretrain_tiny(
     cfg: PretrainConfig, out_dir: str | Path, eval_dir: str | Path | None = None, base: str = "tiny-random", echo=print
 ) -> dict:
     """Pre-train `base` on a separate demo world (`cfg.world_seed`); score captions of `eval_dir`'s
-    `cfg.eval_split` views before and after; write the frozen result to `out_dir` (a backbone dir)."""
+    `cfg.eval_split` views before and after; write the frozen result to `out_dir` (a backbone dir). `out_dir` must
+    be new, empty or an earlier output, apart from `eval_dir` (`check_out_dir`), else InputError up front."""
     import tempfile
 
     from pipeline.demo import generate_world
     from pipeline.vlm.backbone import FrozenVLM
+    from pipeline.vlm.backbone_dir import PRETRAIN_FILE, check_out_dir
 
     out_dir = Path(out_dir)
+    check_out_dir(out_dir, PRETRAIN_FILE, [eval_dir])
     if eval_dir is not None and not (Path(eval_dir) / "world").is_dir():
         raise InputError(Path(eval_dir) / "world", "not a demo world (captions are scored on demo-world views)")
     t0 = time.perf_counter()

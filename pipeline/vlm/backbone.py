@@ -26,7 +26,7 @@ import torch
 from pipeline.common.errors import InputError
 from pipeline.store.provenance import STAGE1_FILE
 from pipeline.vlm import prompts
-from pipeline.vlm.backbone_dir import QFORMER_SUBFOLDER, config_digest, replace_dir, weights_digest
+from pipeline.vlm.backbone_dir import PRETRAIN_FILE, QFORMER_SUBFOLDER, config_digest, replace_dir, weights_digest
 from pipeline.vlm.loading import LoadedBackbone, checked_stage1_base, load_hf_backbone, marker_span, overlay_stage1
 from pipeline.vlm.presets import resolve_backbone
 
@@ -196,19 +196,19 @@ class FrozenVLM:
         out = self.model.language_model(inputs_embeds=embeds, attention_mask=attn.to(self.device), labels=labels)
         return out.loss
 
-    def save(self, out_dir: str | Path, extra: dict[str, Any] | None = None) -> Path:
+    def save(self, out_dir: str | Path, extra: dict[str, Any]) -> Path:
         """Write this backbone (weights, config, tokenizers with NavGPT-2's tokens, image processor) as a normal HF
-        directory, atomically (temp dir, fsync, rename); `extra` goes to `navgpt2_backbone.json`."""
+        directory, atomically (temp dir, fsync, rename); `extra` goes to `PRETRAIN_FILE`, which marks the directory
+        as this method's output (`replace_dir` replaces nothing else)."""
 
         def write(tmp: Path) -> None:
             self.model.save_pretrained(tmp)
             self.tokenizer.save_pretrained(tmp)
             self.qformer_tokenizer.save_pretrained(tmp / QFORMER_SUBFOLDER)
             self.image_processor.save_pretrained(tmp)
-            if extra is not None:
-                (tmp / "navgpt2_backbone.json").write_text(json.dumps(extra, indent=2, sort_keys=True) + "\n")
+            (tmp / PRETRAIN_FILE).write_text(json.dumps(extra, indent=2, sort_keys=True) + "\n")
 
-        return replace_dir(Path(out_dir), write)
+        return replace_dir(Path(out_dir), write, PRETRAIN_FILE)
 
     def _hidden(self, embeds: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
         """Last encoder layer (T5) or last decoder layer after the final norm (LLaMA). [B, T, d]"""

@@ -16,11 +16,13 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from pipeline.common.errors import InputError
 from pipeline.store.provenance import STAGE1_FILE
 from pipeline.vlm import prompts
 
 QFORMER_SUBFOLDER = "qformer_tokenizer"  # where HF InstructBlipProcessor keeps the Q-former tokenizer
 STAGE1_WEIGHTS = "qformer.safetensors"
+PRETRAIN_FILE = "navgpt2_backbone.json"  # a `navgpt2 pretrain-tiny` dir: its recipe and scores
 # What stage 1 trains (paper Sec. 3.3; official `blip2_t5_instruct_nav.py` freezes the ViT and the LLM): the query
 # tokens, the Q-former (its text embeddings included), `ln_vision` (HF: vision_model.post_layernorm), the projection.
 STAGE1_PREFIXES = ("query_tokens", "qformer.", "vision_model.post_layernorm.", "language_projection.")
@@ -57,14 +59,38 @@ def fsync_tree(root: Path) -> None:
             os.close(fd)
 
 
-def replace_dir(out_dir: Path, write: Callable[[Path], None]) -> Path:
-    """Fill a temp dir beside `out_dir` with `write(tmp)`, fsync it, then swap it in for `out_dir` (a previous one
-    is renamed aside and deleted): a reader finds the old directory or the new one, never half of one."""
+def check_out_dir(out_dir: str | Path, marker: str, inputs: Sequence[str | Path | None] = ()) -> None:
+    """Refuse (InputError, one line) an output directory that `replace_dir` must not replace: a path equal to,
+    inside or holding one of `inputs`; anything but a directory (a file, a symlink); a non-empty directory without
+    `marker` (not an earlier output of the command that writes `marker`). An absent or empty directory, or an
+    earlier output, passes."""
+    out_dir = Path(out_dir)
+    o = out_dir.resolve()
+    for src in (Path(p) for p in inputs if p is not None):
+        s = src.resolve()
+        if s == o or s in o.parents or o in s.parents:
+            raise InputError(out_dir, f"overlaps the input {src}; choose an output directory outside it")
+    if out_dir.is_symlink() or (out_dir.exists() and not out_dir.is_dir()):
+        raise InputError(out_dir, "exists and is not a directory; expected a new directory or an earlier output")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / marker).is_file():
+        raise InputError(
+            out_dir,
+            f"is a non-empty directory without {marker} (not an earlier output of this command); "
+            "choose a new or empty directory",
+        )
+
+
+def replace_dir(out_dir: Path, write: Callable[[Path], None], marker: str) -> Path:
+    """Fill a temp dir beside `out_dir` with `write(tmp)` (which writes `marker`), fsync it, then swap it in for
+    `out_dir`: a reader finds the old directory or the new one, never half of one. Only what `check_out_dir`
+    passes is replaced (an earlier output is renamed aside and deleted); anything else is an InputError."""
+    check_out_dir(out_dir, marker)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}."))
     try:
         write(tmp)
         fsync_tree(tmp)
+        check_out_dir(out_dir, marker)  # again: the target may have changed while `write` ran
         old = out_dir.with_name(f".{out_dir.name}.old")
         if out_dir.exists():
             os.rename(out_dir, old)

@@ -47,6 +47,26 @@ def test_same_seed_same_tensors(tuned, tiny_world, tiny_backbone, tmp_path):
     assert manifest["tensors_sha256"] == tuned[1]["tensors_sha256"]
 
 
+def test_out_must_be_new_empty_or_an_earlier_output(tuned, tiny_world, tiny_backbone, tmp_path):
+    """A foreign directory or the data dir is refused before any training, and kept; an earlier output is
+    replaced whole."""
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("x")
+    with pytest.raises(InputError, match="non-empty directory without navgpt2_stage1.json"):
+        tune_qformer(CFG, tiny_world, str(tiny_backbone), mine, echo=lambda *_: None)
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
+    data = shutil.copytree(tiny_world, tmp_path / "data")
+    files = sorted(data.rglob("*"))
+    with pytest.raises(InputError, match="overlaps the input"):
+        tune_qformer(CFG, data, str(tiny_backbone), data, echo=lambda *_: None)
+    assert sorted(data.rglob("*")) == files
+    again = shutil.copytree(tuned[0], tmp_path / "again")
+    (again / "stale.txt").write_text("from the first run")
+    tune_qformer(CFG, tiny_world, str(tiny_backbone), again, echo=lambda *_: None)
+    assert sorted(p.name for p in again.iterdir()) == sorted(p.name for p in tuned[0].iterdir())
+
+
 def test_only_stage1_parameters_get_gradients_and_the_loss_falls(tiny_world, tiny_backbone):
     from pipeline.store.units import make_source
     from pipeline.tuning.stage1 import _trainable

@@ -170,3 +170,23 @@ def test_recreate_command_names_every_non_default_option():
     )
     help_text = CliRunner().invoke(app, ["pretrain-tiny", "--help"], terminal_width=200).output
     assert all(flag in help_text for flag, _ in CLI_OPTIONS), help_text
+
+
+def test_out_must_be_new_empty_or_an_earlier_output(tmp_path):
+    """A foreign directory is refused before any training, and kept; an earlier output is replaced whole."""
+    from pipeline.common.errors import InputError
+    from pipeline.tuning.tiny_pretrain import PretrainConfig, pretrain_tiny
+
+    cfg = PretrainConfig(steps=1, batch_size=2, text_batch_size=2, warmup_steps=1, max_views=8, world_size="tiny")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("x")
+    with pytest.raises(InputError, match="non-empty directory without navgpt2_backbone.json"):
+        pretrain_tiny(cfg, mine, echo=lambda *_: None)
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
+    out = tmp_path / "tiny"
+    pretrain_tiny(cfg, out, echo=lambda *_: None)
+    (out / "stale.txt").write_text("from the first run")
+    pretrain_tiny(cfg, out, echo=lambda *_: None)
+    assert not (out / "stale.txt").exists() and (out / "navgpt2_backbone.json").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine", "tiny"]
