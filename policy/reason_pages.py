@@ -1,4 +1,6 @@
-"""`navgpt2 reason --out`: reasoning.jsonl, one map PNG and one HTML page per episode (views, reasoning, action)."""
+"""`navgpt2 reason --out`: reasoning.jsonl, one map PNG and one HTML page per episode (views, reasoning, action).
+
+Page and map files are named after `safe_stem(instr_id)`, so that every file stays directly inside `--out`."""
 
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.common.filenames import safe_stem
 from pipeline.common.jsonio import atomic_write_bytes
 from pipeline.r2r.datadir import DataDir
 from policy.reason import AGREEMENTS, ReasonReport, StepRecord
@@ -92,9 +95,10 @@ def write_outputs(out: Path, rep: ReasonReport, chosen_eps, preds, data: DataDir
     atomic_write_bytes(files[-1], (json.dumps(summary, indent=2) + "\n").encode())
     pred_of = {p["instr_id"]: [v for v, _, _ in p["trajectory"]] for p in preds}
     for _, ep in chosen_eps[:20]:  # pages for the first 20 episodes (a split run writes the JSONL for all)
-        png = out / f"{ep.instr_id}_map.png"
+        stem = safe_stem(ep.instr_id)
+        png = out / f"{stem}_map.png"
         _map_png(png, data, ep, pred_of[ep.instr_id])
-        page = out / f"{ep.instr_id}.html"
+        page = out / f"{stem}.html"
         atomic_write_bytes(
             page,
             _page(
