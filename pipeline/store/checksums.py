@@ -1,8 +1,9 @@
 """Chunk checksums: every chunk of a new store ends in a CRC32C of its compressed bytes, checked on every read.
 
 A flipped or truncated chunk then fails to decode instead of reading back as numbers. `chunk_error` is the one
-line a reader raises for such a chunk; `verify_store` (`navgpt2 extract --verify`) re-reads every chunk of a store,
-lists the damaged ones and marks their units not done, so the next `navgpt2 extract` rewrites exactly those.
+line a reader raises for such a chunk (`missing_chunk_error` for a latent chunk absent from disk, which zarr would
+read as zeros); `verify_store` (`navgpt2 extract --verify`) re-reads every chunk of a store, lists the damaged
+ones (unreadable or absent) and marks their units not done, so the next `navgpt2 extract` rewrites exactly those.
 Stores written before checksums (no `crc32c` codec in an array's metadata) still read; damage that their
 compressor does not notice reads back as numbers there.
 """
@@ -35,6 +36,19 @@ def chunk_error(store: str | Path, arr, coords: tuple[int, ...], exc: Exception)
     return InputError(
         f"{store}/{arr.path}",
         f"chunk {tuple(coords)}: {what}; run `navgpt2 extract --verify --store {store}`, then re-run extract",
+    )
+
+
+def chunk_present(store: str | Path, arr, coords: tuple[int, ...]) -> bool:
+    """Whether the chunk's file exists in a local store. zarr reads an absent chunk as the fill value (zeros), so
+    for the latent arrays, whose every chunk a finished extraction wrote, an absent one is damage."""
+    return (Path(store) / arr.path / arr.metadata.encode_chunk_key(coords)).is_file()
+
+
+def missing_chunk_error(store: str | Path, arr, coords: tuple[int, ...]) -> InputError:
+    return InputError(
+        f"{store}/{arr.path}",
+        f"chunk {tuple(coords)}: missing; run `navgpt2 extract --verify --store {store}`, then re-run extract",
     )
 
 
@@ -84,21 +98,32 @@ def verify_store(store: Path) -> VerifyReport:
         for name, arr in _arrays(group):
             for coords in chunk_coords(arr):
                 report.chunks += 1
-                try:
-                    read_chunk(arr, coords)
-                except Exception as e:  # a codec raises ValueError, zstd its own types
-                    report.damaged.append(str(chunk_error(store, arr, coords, e)).split(";")[0])
-                    if name in DONE_ARRAYS:
-                        to_mark[DONE_ARRAYS[name]].add(coords[0])
-                    elif name in to_mark:
-                        to_mark[name].add(coords[0])
-                    else:
-                        report.unrepairable += 1
+                damage = _damage(store, name, arr, coords)
+                if damage is None:
+                    continue
+                report.damaged.append(damage)
+                if name in DONE_ARRAYS:
+                    to_mark[DONE_ARRAYS[name]].add(coords[0])
+                elif name in to_mark:
+                    to_mark[name].add(coords[0])
+                else:
+                    report.unrepairable += 1
         for name, chunks in to_mark.items():
             for c in sorted(chunks):
                 group[name][c] = 0  # a whole chunk (one flag per chunk): written without reading the old one
             report.marked += len(chunks)
         return report
+
+
+def _damage(store: Path, name: str, arr, coords: tuple[int, ...]) -> str | None:
+    """What is wrong with one chunk (absent from a latent array, or unreadable), else None."""
+    if name in DONE_ARRAYS and not chunk_present(store, arr, coords):
+        return str(missing_chunk_error(store, arr, coords)).split(";")[0]
+    try:
+        read_chunk(arr, coords)
+    except Exception as e:  # a codec raises ValueError, zstd its own types
+        return str(chunk_error(store, arr, coords, e)).split(";")[0]
+    return None
 
 
 def _arrays(group) -> list[tuple[str, object]]:

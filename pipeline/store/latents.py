@@ -18,7 +18,8 @@ small and float16's 10 mantissa bits keep 8x more precision than bfloat16's 7 at
 While an extraction is under way the root attributes hold `pending`; `LatentStore.open` refuses such a store,
 so a half-written store is never read as valid. zarr's LocalStore writes every chunk atomically (temp file +
 rename), so a chunk is either absent or whole; each chunk of a store made by this version ends in a CRC32C
-(`pipeline.store.checksums`), so one damaged on disk is an InputError naming the array and chunk, not numbers.
+(`pipeline.store.checksums`), so one damaged on disk is an InputError naming the array and chunk, not numbers;
+so is a latent chunk missing from disk (zarr would read it as zeros).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.common.errors import InputError
-from pipeline.store.checksums import chunk_error
+from pipeline.store.checksums import chunk_error, chunk_present, missing_chunk_error
 
 SCHEMA_VERSION = 1
 N_QUERY = 32
@@ -138,6 +139,9 @@ class LatentStore:
             self._cache.move_to_end(key)
             return hit
         cs = arr.chunks[0]
+        coords = (c,) + (0,) * (arr.ndim - 1)
+        if not chunk_present(self.path, arr, coords):
+            raise missing_chunk_error(self.path, arr, coords)
         try:
             block = np.asarray(arr[c * cs : (c + 1) * cs])
         except Exception as e:  # a checksum mismatch (ValueError) or an undecodable chunk of an older store

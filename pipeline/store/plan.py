@@ -18,7 +18,7 @@ import numpy as np
 from pipeline.common.errors import InputError
 from pipeline.r2r.candidates import viewpoint_candidates
 from pipeline.r2r.datadir import DataDir
-from pipeline.store.checksums import compressors
+from pipeline.store.checksums import chunk_present, compressors
 from pipeline.store.latents import N_QUERY, STORAGE_DTYPE, token_chunk_rows, view_chunk_rows
 
 KEY_CHUNK = 1 << 16
@@ -81,10 +81,13 @@ def create_store(path: Path, d_model: int) -> None:
             raise
 
 
-def _damaged(group, name: str, n_rows: int, cs: int) -> list[int]:
-    """Chunks holding rows below `n_rows` whose flag is 0: marked damaged by `--verify`."""
-    flags = group[name][:]
-    return [c for c in range(min(len(flags), -(-n_rows // cs))) if flags[c] == 0]
+def _damaged(group, latents: str, done: str, n_rows: int) -> list[int]:
+    """Chunks holding rows below `n_rows` whose flag is 0 (marked damaged by `--verify`) or whose latent chunk
+    is absent from disk (deleted: zarr would read it as zeros)."""
+    arr, flags = group[latents], group[done][:]
+    root = group.store.root
+    n = min(len(flags), -(-n_rows // arr.chunks[0]))
+    return [c for c in range(n) if flags[c] == 0 or not chunk_present(root, arr, (c,) + (0,) * (arr.ndim - 1))]
 
 
 def _repair_texts(group, data: DataDir, splits: list[str], chunks: list[int], cs: int) -> dict[str, str]:
@@ -126,8 +129,8 @@ def make_plan(split: str, data: DataDir, group, identity: dict, backbone_dir: Pa
     offsets0 = group["instructions/offsets"][:]
     manifest = dict(group.attrs).get("manifest") or {}
     repair = {
-        "views": _damaged(group, "views/done", n_views0, group["views/latents"].chunks[0]),
-        "tokens": _damaged(group, "instructions/done", int(offsets0[-1]), group["instructions/latents"].chunks[0]),
+        "views": _damaged(group, "views/latents", "views/done", n_views0),
+        "tokens": _damaged(group, "instructions/latents", "instructions/done", int(offsets0[-1])),
     }
     texts = _repair_texts(
         group, data, manifest.get("splits", []), repair["tokens"], group["instructions/latents"].chunks[0]

@@ -22,7 +22,7 @@ from pipeline.common.errors import InputError
 from pipeline.common.jsonio import read_json
 from pipeline.r2r.candidates import viewpoint_candidates
 from pipeline.r2r.datadir import DataDir
-from pipeline.store.checksums import chunk_error
+from pipeline.store.checksums import chunk_error, chunk_present, missing_chunk_error
 
 log = logging.getLogger(__name__)
 
@@ -191,7 +191,12 @@ def _token_unit(ctx: WorkerContext, chunk: int, lo: int) -> int:
 def run_unit(unit, ctx: WorkerContext, inputs: ViewInputs | None = None) -> int:
     """Compute and write one unit; returns the number of views it wrote (0 for token units). A view unit's
     inputs may come already loaded (`_pipelined`), else they are loaded here. Rewriting part of a chunk reads it
-    first: a damaged one is the one-line `chunk_error`."""
+    first: a damaged one is the one-line `chunk_error`, an absent one (it would read as zeros)
+    `missing_chunk_error`."""
+    arr = _open(ctx)["views/latents" if unit.kind == "views" else "instructions/latents"]
+    coords = (unit.chunk,) + (0,) * (arr.ndim - 1)
+    if unit.lo > unit.chunk * arr.chunks[0] and not chunk_present(ctx.store, arr, coords):
+        raise missing_chunk_error(ctx.store, arr, coords)
     try:
         if unit.kind != "views":
             return _token_unit(ctx, unit.chunk, unit.lo)
@@ -199,8 +204,7 @@ def run_unit(unit, ctx: WorkerContext, inputs: ViewInputs | None = None) -> int:
     except ValueError as e:
         if "checksum" not in str(e):
             raise
-        arr = _open(ctx)["views/latents" if unit.kind == "views" else "instructions/latents"]
-        raise chunk_error(ctx.store, arr, (unit.chunk,) + (0,) * (arr.ndim - 1), e) from None
+        raise chunk_error(ctx.store, arr, coords, e) from None
 
 
 def _dask_unit(unit, ctx: WorkerContext) -> int:

@@ -1,0 +1,123 @@
+"""Lost chunks (issue 39): a store never reads a deleted latent chunk as zeros."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+from conftest import write_feature_world
+from typer.testing import CliRunner
+
+from cli import app
+from pipeline.common.errors import InputError
+from pipeline.store import latents as store_module
+from pipeline.store.extract import ExtractConfig, run_extract
+from pipeline.store.latents import LatentStore
+
+SMALL = 32 * 128 * 2 * 8  # 8 views, 8 tokens x 4 per chunk: several chunks in the feature world
+
+
+@pytest.fixture
+def world(tmp_path) -> Path:
+    return write_feature_world(tmp_path / "world")
+
+
+def _args(world: Path, store: Path, backbone: Path, split: str = "train") -> list[str]:
+    feats, bb = str(world / "feats.h5"), str(backbone)
+    return ["extract", "--split", split, "--data-dir", str(world), "--store", str(store), "--images", feats,
+            "--backbone-path", bb, "--set", "dtype=fp32", "--set", "batch_size=8"]  # fmt: skip
+
+
+def _extract(world: Path, store: Path, backbone: Path, split: str = "train"):
+    cfg = ExtractConfig(
+        split=split,
+        data_dir=world,
+        store=store,
+        backbone_path=backbone,
+        images=str(world / "feats.h5"),
+        dtype="fp32",
+        batch_size=8,
+    )
+    return run_extract(cfg)
+
+
+def _edit(world: Path, split: str, k: int, text: str, instr: int = 0) -> Path:
+    path = world / "annotations" / f"R2R_{split}.json"
+    eps = json.loads(path.read_text())
+    eps[k]["instructions"][instr] = text
+    path.write_text(json.dumps(eps))
+    return path
+
+
+def _one_line(r) -> str:
+    assert "Traceback" not in r.stdout + r.stderr
+    assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
+    assert r.exit_code == 2, r.output
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    return lines[0]
+
+
+def _tree(path: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+# ---------------------------------------------------------------- case 3: a deleted chunk read as zeros
+
+
+@pytest.fixture
+def small_store(world, tiny_backbone, tmp_path, monkeypatch) -> Path:
+    monkeypatch.setattr(store_module, "CHUNK_BYTES", SMALL)
+    store = tmp_path / "ref.zarr"
+    _extract(world, store, tiny_backbone, "train")
+    return store
+
+
+def test_deleted_chunk_is_one_line_on_read(small_store):
+    (small_store / "views" / "latents" / "c" / "1" / "0" / "0").unlink()
+    (small_store / "instructions" / "latents" / "c" / "0" / "0").unlink()
+    st = LatentStore(small_store)
+    st.view_latents([0])  # chunk 0 is there
+    with pytest.raises(InputError, match=r"ref.zarr/views/latents: chunk \(1, 0, 0\): missing; run `navgpt2 extract"):
+        st.view_latents([8])
+    with pytest.raises(InputError, match=r"ref.zarr/instructions/latents: chunk \(0, 0\): missing"):
+        st.instruction_latents("0_0")
+
+
+def test_verify_reports_a_deleted_chunk_and_extract_rewrites_it(small_store, world, tiny_backbone):
+    key = "views/latents/c/1/0/0"
+    kept = (small_store / key).read_bytes()
+    (small_store / key).unlink()
+    r = CliRunner().invoke(app, ["extract", "--verify", "--store", str(small_store)])
+    assert r.exit_code == 0, r.output
+    assert r.output.splitlines()[0] == f"{small_store}/views/latents: chunk (1, 0, 0): missing"
+    assert "1 damaged; 1 units marked not done" in r.output
+    summary = _extract(world, small_store, tiny_backbone, "val_seen")
+    assert summary.repaired == 1 and (small_store / key).read_bytes() == kept
+
+
+def test_extract_rewrites_a_deleted_chunk_without_verify(small_store, world, tiny_backbone):
+    key = "instructions/latents/c/0/0"
+    kept = (small_store / key).read_bytes()
+    (small_store / key).unlink()
+    summary = _extract(world, small_store, tiny_backbone, "train")
+    assert summary.repaired == 1 and (small_store / key).read_bytes() == kept
+
+
+def test_extension_into_a_deleted_chunk_keeps_the_older_rows(small_store, world, tiny_backbone, tmp_path):
+    """val_seen's first tokens go into train's last, partial, token chunk: with that chunk deleted, the extension
+    recomputes train's rows in it instead of writing val_seen's beside zeros."""
+    intact = Path(shutil.copytree(small_store, tmp_path / "intact.zarr"))
+    tok = zarr.open_group(small_store, mode="r")["instructions/latents"]
+    last = (tok.shape[0] - 1) // tok.chunks[0]
+    assert tok.shape[0] % tok.chunks[0]  # partial: shared with the extension
+    (small_store / "instructions" / "latents" / "c" / str(last) / "0").unlink()
+    _extract(world, small_store, tiny_backbone, "val_seen")
+    _extract(world, intact, tiny_backbone, "val_seen")
+    a, b = LatentStore(small_store), LatentStore(intact)
+    for iid in b.instr_row:
+        np.testing.assert_allclose(a.instruction_latents(iid), b.instruction_latents(iid), atol=2e-3, rtol=2e-3)
