@@ -9,6 +9,7 @@ Layout (one zarr group):
     instructions/latents [total_tokens, d] float16  chunks of ~2 MB
     instructions/offsets [n_instr + 1] int64        rows of instruction i: offsets[i]:offsets[i+1]
     instructions/instr_id[n_instr] str
+    instructions/text_sha256 [n_instr] str           `text_hash` of the text extracted (absent in older stores)
     instructions/done    [n_token_chunks] uint8
 and the manifest in the root attributes (also written as `manifest.json` beside the store).
 
@@ -19,7 +20,8 @@ While an extraction is under way the root attributes hold `pending`; `LatentStor
 so a half-written store is never read as valid. zarr's LocalStore writes every chunk atomically (temp file +
 rename), so a chunk is either absent or whole; each chunk of a store made by this version ends in a CRC32C
 (`pipeline.store.checksums`), so one damaged on disk is an InputError naming the array and chunk, not numbers;
-so is a latent chunk missing from disk (zarr would read it as zeros).
+so is a latent chunk missing from disk (zarr would read it as zeros). An instruction's latents are read only
+for the text they were extracted from (`instruction_latents(instr_id, text)`).
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ STORAGE_DTYPE = "float16"
 CHUNK_BYTES = 2 * 1024 * 1024
 MANIFEST_FILE = "manifest.json"
 IDENTITY_KEYS = ("backbone", "prompts", "compute_dtype", "image_source", "schema_version")
+TEXT_HASH = "instructions/text_sha256"
 
 warnings.filterwarnings("ignore", message="Consolidated metadata is currently not part", module="zarr")
 warnings.filterwarnings("ignore", message="Object at .* is not recognized as a component", module="zarr")
@@ -53,6 +56,11 @@ def view_chunk_rows(d_model: int) -> int:
 
 def token_chunk_rows(d_model: int) -> int:
     return max(16, CHUNK_BYTES // (d_model * 2))
+
+
+def text_hash(text: str) -> str:
+    """The 16 hex digits of an instruction text's SHA-256 that the store keeps beside its instr_id."""
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def identity_hash(manifest: dict[str, Any]) -> str:
@@ -112,6 +120,9 @@ class LatentStore:
         self.d_model = int(self._views.shape[2])
         self.view_row = {(str(s), str(v), int(i)): r for r, (s, v, i) in enumerate(zip(scans, vps, ixs, strict=True))}
         self.instr_row = {str(x): r for r, x in enumerate(ids)}
+        self.text_hashes = [str(h) for h in self.group[TEXT_HASH][:]] if TEXT_HASH in self.group else None
+        if self.text_hashes is not None and len(self.text_hashes) != len(ids):
+            raise InputError(self.path, f"{TEXT_HASH} has {len(self.text_hashes)} rows, instr_id {len(ids)}")
         self.identity = identity_hash(self.manifest)
         self._cache: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
         self._cache_bytes = cache_bytes
@@ -165,12 +176,21 @@ class LatentStore:
         """[n, 32, d] float16 for store rows (see `view_row`)."""
         return self._rows("views", self._views, np.asarray(rows, dtype=np.int64))
 
-    def instruction_latents(self, instr_id: str) -> np.ndarray:
-        """[L, d] float16: the instruction's tokens strictly between [INST] and [/INST]."""
+    def instruction_latents(self, instr_id: str, text: str | None = None) -> np.ndarray:
+        """[L, d] float16: the instruction's tokens strictly between [INST] and [/INST]. Given `text` (the
+        episode's instruction), refuses latents extracted from another text; a store without text hashes (made
+        before them) cannot tell and reads as before."""
         r = self.instr_row.get(instr_id)
         if r is None:
             raise InputError(
                 self.path, f"no instruction latents for {instr_id}; extract its split first", record=instr_id
+            )
+        if text is not None and self.text_hashes is not None and self.text_hashes[r] not in ("", text_hash(text)):
+            raise InputError(
+                self.path,
+                "latents were extracted from another text of this instruction (the annotation changed); "
+                "re-extract the split into a new --store",
+                record=instr_id,
             )
         a, b = int(self.offsets[r]), int(self.offsets[r + 1])
         return self._rows("tokens", self._tokens, np.arange(a, b))

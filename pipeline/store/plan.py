@@ -19,7 +19,7 @@ from pipeline.common.errors import InputError
 from pipeline.r2r.candidates import viewpoint_candidates
 from pipeline.r2r.datadir import DataDir
 from pipeline.store.checksums import chunk_present, compressors
-from pipeline.store.latents import N_QUERY, STORAGE_DTYPE, token_chunk_rows, view_chunk_rows
+from pipeline.store.latents import N_QUERY, STORAGE_DTYPE, TEXT_HASH, text_hash, token_chunk_rows, view_chunk_rows
 
 KEY_CHUNK = 1 << 16
 
@@ -64,7 +64,12 @@ def create_store(path: Path, d_model: int) -> None:
         dtype=STORAGE_DTYPE,
         compressors=comp,
     )
-    for name, dtype in (("views/scan", str), ("views/viewpoint", str), ("instructions/instr_id", str)):
+    for name, dtype in (
+        ("views/scan", str),
+        ("views/viewpoint", str),
+        ("instructions/instr_id", str),
+        (TEXT_HASH, str),
+    ):
         g.create_array(name, shape=(0,), chunks=(KEY_CHUNK,), dtype=dtype, compressors=comp)
     g.create_array("views/view_index", shape=(0,), chunks=(KEY_CHUNK,), dtype="uint8", compressors=comp)
     g.create_array("views/done", shape=(0,), chunks=(1,), dtype="uint8", compressors=comp)
@@ -110,7 +115,31 @@ def _repair_texts(group, data: DataDir, splits: list[str], chunks: list[int], cs
     return texts
 
 
+def _checked_texts(split: str, data: DataDir, group) -> list[tuple[str, str]]:
+    """(instr_id, text) of the split's instructions not yet in the store. Refuses, naming the annotation file and
+    the instr_id, an instr_id already in the store with another text (its latents would be stale; a store without
+    text hashes, made before them, cannot tell)."""
+    ann = data.annotation_path(split)
+    ids = [str(i) for i in group["instructions/instr_id"][:]]
+    hashes = [str(h) for h in group[TEXT_HASH][:]] if TEXT_HASH in group else [""] * len(ids)
+    have = dict(zip(ids, hashes, strict=True))
+    new = []
+    for ep in data.episodes(split):
+        if ep.instr_id not in have:
+            new.append((ep.instr_id, ep.instruction))
+        elif have[ep.instr_id] and have[ep.instr_id] != text_hash(ep.instruction):
+            raise InputError(
+                ann,
+                f"text differs from the one extracted into {group.store.root} under this instr_id; use a new --store",
+                record=ep.instr_id,
+                field="instructions",
+            )
+    return new
+
+
 def make_plan(split: str, data: DataDir, group, identity: dict, backbone_dir: Path) -> dict:
+    """The plan of extracting `split` into `group` (see the module docstring); refuses a changed instruction text
+    (`_checked_texts`) before anything is written."""
     from pipeline.vlm.loading import instruction_token_counts
 
     have_views = set(
@@ -121,9 +150,8 @@ def make_plan(split: str, data: DataDir, group, identity: dict, backbone_dir: Pa
             strict=True,
         )
     )
-    have_instr = set(group["instructions/instr_id"][:].tolist())
     new_views = [k for k in split_views(data, split) if k not in have_views]
-    new_instr = [(ep.instr_id, ep.instruction) for ep in data.episodes(split) if ep.instr_id not in have_instr]
+    new_instr = _checked_texts(split, data, group)
     lengths = instruction_token_counts(backbone_dir, [t for _, t in new_instr]) if new_instr else []
     n_views0 = int(group["views/latents"].shape[0])
     offsets0 = group["instructions/offsets"][:]
@@ -175,6 +203,10 @@ def pending_units(group, plan: dict) -> tuple[list[Unit], int]:
     ids, offs = group["instructions/instr_id"], group["instructions/offsets"]
     ids.resize((i0 + len(instr),))
     offs.resize((i0 + len(instr) + 1,))
+    if TEXT_HASH in group:  # absent in stores made before text hashes
+        group[TEXT_HASH].resize((i0 + len(instr),))
+        if instr:
+            group[TEXT_HASH][i0:] = np.array([text_hash(t) for _, t, _ in instr])
     if instr:
         ids[i0:] = np.array([i for i, _, _ in instr])
         offs[i0 + 1 :] = t0 + np.cumsum([n for _, _, n in instr])

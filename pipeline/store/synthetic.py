@@ -18,7 +18,7 @@ from pipeline.common.errors import InputError
 from pipeline.common.jsonio import atomic_write_json
 from pipeline.r2r.datadir import DataDir
 from pipeline.store.extract import _open_rw
-from pipeline.store.latents import MANIFEST_FILE, N_QUERY, SCHEMA_VERSION, STORAGE_DTYPE
+from pipeline.store.latents import MANIFEST_FILE, N_QUERY, SCHEMA_VERSION, STORAGE_DTYPE, TEXT_HASH, text_hash
 from pipeline.store.plan import create_store, split_views
 
 log = logging.getLogger(__name__)
@@ -54,12 +54,14 @@ def write_random_store(
         raise InputError(path, "already exists; choose a new path for the synthetic store")
     views: dict[tuple[str, str, int], None] = {}
     instructions: dict[str, int] = {}
+    texts: dict[str, str] = {}
     episodes = [ep for s in splits for ep in data.episodes(s)]
     episodes += [ep for f in extra_annotations for ep in data.episodes_from_file(f)]
     for split in splits:
         views.update(dict.fromkeys(split_views(data, split)))
     for ep in episodes:
         instructions.setdefault(ep.instr_id, _token_count(ep.instruction, tokens_per_instruction))
+        texts.setdefault(ep.instr_id, ep.instruction)
     keys = list(views)
     create_store(path, d_model)
     g = _open_rw(path)
@@ -73,8 +75,10 @@ def write_random_store(
             g[name][:] = np.array(values, dtype=np.uint8) if col == 2 else np.array(values)
     g["instructions/instr_id"].resize((len(instructions),))
     g["instructions/offsets"].resize((len(instructions) + 1,))
+    g[TEXT_HASH].resize((len(instructions),))
     if instructions:
         g["instructions/instr_id"][:] = np.array(list(instructions))
+        g[TEXT_HASH][:] = np.array([text_hash(texts[i]) for i in instructions])
         g["instructions/offsets"][:] = np.concatenate([[0], np.cumsum(list(instructions.values()))])
     for kind, name, done, total in (
         (0, "views/latents", "views/done", n_views),

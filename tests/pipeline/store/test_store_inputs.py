@@ -1,4 +1,5 @@
-"""Lost chunks (issue 39): a store never reads a deleted latent chunk as zeros."""
+"""Annotation texts and lost chunks (issue 39): a store never serves latents of another text or reads a deleted
+latent chunk as zeros."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from cli import app
 from pipeline.common.errors import InputError
 from pipeline.store import latents as store_module
 from pipeline.store.extract import ExtractConfig, run_extract
-from pipeline.store.latents import LatentStore
+from pipeline.store.latents import TEXT_HASH, LatentStore
 
 SMALL = 32 * 128 * 2 * 8  # 8 views, 8 tokens x 4 per chunk: several chunks in the feature world
 
@@ -64,6 +65,51 @@ def _one_line(r) -> str:
 
 def _tree(path: Path) -> dict[str, bytes]:
     return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+# ---------------------------------------------------------------- case 2: stale instruction latents
+
+
+def test_edited_instruction_text_is_refused_naming_file_and_instr_id(world, tiny_backbone, tmp_path):
+    store = tmp_path / "s.zarr"
+    assert CliRunner().invoke(app, _args(world, store, tiny_backbone)).exit_code == 0
+    before = _tree(store)
+    ann = _edit(world, "train", 1, "a much shorter text")
+    line = _one_line(CliRunner().invoke(app, _args(world, store, tiny_backbone)))
+    assert str(ann) in line and "record 1_0" in line and "text differs" in line and "new --store" in line
+    assert _tree(store) == before
+
+
+def test_split_reusing_a_path_id_with_other_text_is_refused(world, tiny_backbone, tmp_path):
+    store = tmp_path / "s.zarr"
+    _extract(world, store, tiny_backbone, "train")
+    path = world / "annotations" / "R2R_val_seen.json"
+    eps = json.loads(path.read_text())
+    eps[0]["path_id"] = 0  # instr_ids 0_k, as train's, with other (upper-case) texts
+    path.write_text(json.dumps(eps))
+    with pytest.raises(InputError, match=r"R2R_val_seen.json: record 0_0: field 'instructions': text differs"):
+        _extract(world, store, tiny_backbone, "val_seen")
+
+
+def test_reader_refuses_latents_of_another_text(world, tiny_backbone, tmp_path):
+    store = tmp_path / "s.zarr"
+    _extract(world, store, tiny_backbone, "train")
+    st = LatentStore(store)
+    ep = json.loads((world / "annotations" / "R2R_train.json").read_text())[1]
+    assert st.instruction_latents("1_0", ep["instructions"][0]).shape[0] > 0
+    assert st.instruction_latents("1_0").shape[0] > 0  # no text: as before
+    with pytest.raises(InputError, match=r"s.zarr: record 1_0: latents were extracted from another text"):
+        st.instruction_latents("1_0", "a much shorter text")
+
+
+def test_store_without_text_hashes_still_reads_and_extends(world, tiny_backbone, tmp_path):
+    store = tmp_path / "old.zarr"
+    _extract(world, store, tiny_backbone, "train")
+    shutil.rmtree(store / TEXT_HASH)  # as made before text hashes
+    zarr.consolidate_metadata(store)
+    _extract(world, store, tiny_backbone, "val_seen")
+    st = LatentStore(store)
+    assert st.text_hashes is None and st.instruction_latents("1_0", "anything").shape[0] > 0
 
 
 # ---------------------------------------------------------------- case 3: a deleted chunk read as zeros

@@ -75,7 +75,7 @@ def test_every_array_of_a_new_store_is_checksummed(reference):
 
     g = zarr.open_group(reference, mode="r")
     arrays = [a for grp in ("views", "instructions") for _, a in g[grp].arrays()]
-    assert len(arrays) == 9 and all(has_checksums(a) for a in arrays)
+    assert len(arrays) == 10 and all(has_checksums(a) for a in arrays)
     assert LatentStore(reference).view_latents([0]).shape == (1, 32, 128)
 
 
