@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import torch
 
-from pipeline.common.jsonio import atomic_write_json
+from pipeline.common.jsonio import atomic_write_json, check_output_file
 from pipeline.r2r.annotations import Episode
 from pipeline.r2r.datadir import DataDir
 from pipeline.r2r.predictions import flatten_trajectory
@@ -117,8 +117,14 @@ def evaluate_checkpoint(
 
 def evaluate_checkpoint_job(checkpoint, store, data_dir, split: str, blind: bool | None = None, output=None) -> str:
     """`navgpt2 evaluate --checkpoint`: predictions and metrics beside `output` (else beside the checkpoint),
-    the metrics JSON also at `output` when given; returns what the command prints."""
+    the metrics JSON also at `output` when given; an `output` that is the checkpoint or lies in the store or the
+    data dir's inputs is refused before the rollout (`check_output_file`); returns what the command prints."""
     out_dir = Path(output).parent if output else Path(checkpoint).parent
+    if output is not None:
+        dirs = [store, Path(data_dir) / "connectivity", Path(data_dir) / "annotations"]
+        check_output_file(output, [checkpoint], dirs)
+        for name in (f"{split}_predictions.json", f"{split}_metrics.json"):
+            check_output_file(out_dir / name, [checkpoint], dirs)
     report = evaluate_checkpoint(checkpoint, store, data_dir, split, blind=blind, out_dir=out_dir)
     if output is not None:
         atomic_write_json(output, report.to_json())

@@ -536,6 +536,47 @@ def _(root, bb):
     return _pretrain(root / "tiny", "not a directory")
 
 
+# ---------------------------------------------------------------- output files (evaluate, candidates)
+
+
+def _eval_to(root: Path, output: Path, keyword: str, preds: Path | None = None) -> Case:
+    c = _evaluate(root, _line(root), str(output), keyword, preds=preds or GT)
+    return c._replace(args=[*c.args[:-1], str(output)], output=root / "nothing-written")
+
+
+@case("out_evaluate_is_predictions")
+def _(root, bb):
+    preds = _dump(root / "preds.json", GT)
+    return _eval_to(root, preds, "is the input", preds=preds)
+
+
+@case("out_evaluate_symlink")
+def _(root, bb):
+    target = _dump(root / "elsewhere" / "keep.json", {"keep": 1})
+    (root / "m.json").symlink_to(target)
+    return _eval_to(root, root / "m.json", "is a symlink")
+
+
+@case("out_evaluate_fifo")
+def _(root, bb):
+    import os
+
+    os.mkfifo(root / "m.json")
+    return _eval_to(root, root / "m.json", "not a regular file")
+
+
+@case("out_evaluate_over_annotations")
+def _(root, bb):
+    return _eval_to(root, root / "data" / "annotations" / "R2R_val.json", "inside the input directory")
+
+
+@case("out_candidates_over_connectivity")
+def _(root, bb):
+    data = _line(root)
+    c = _candidates(root, data, str(_conn(data)), "inside the input directory")
+    return c._replace(args=[*c.args[:-1], str(_conn(data))], output=root / "nothing-written")
+
+
 # ---------------------------------------------------------------- stores (navgpt2 extract)
 
 

@@ -473,6 +473,29 @@ def _(root, request):
 # ---------------------------------------------------------------- evaluate --checkpoint
 
 
+def _eval_to(root: Path, output: Path, bad: str, keyword: str) -> Case:
+    c = _eval(root, bad, keyword)
+    args = [*c.args[:-1], str(output)]
+    return c._replace(args=args, output=root / "nothing-written")
+
+
+@case("eval_output_is_the_checkpoint")
+def _(root, request):
+    ckpt = root / "run" / "best.safetensors"
+    return _eval_to(root, ckpt, str(ckpt), "is the input")
+
+
+@case("eval_output_inside_the_store")
+def _(root, request):
+    return _eval_to(root, root / "store" / "metrics.json", "store/metrics.json", "inside the input directory")
+
+
+@case("eval_output_over_annotations")
+def _(root, request):
+    ann = root / "data" / "annotations" / "R2R_val_unseen.json"
+    return _eval_to(root, ann, str(ann), "inside the input directory")
+
+
 @case("eval_checkpoint_truncated")
 def _(root, request):
     c = _eval(root, "best.safetensors", "not a safetensors checkpoint")

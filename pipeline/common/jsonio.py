@@ -1,10 +1,12 @@
-"""Reading JSON inputs with one-line errors, and writing JSON outputs atomically."""
+"""Reading JSON inputs with one-line errors, and writing JSON outputs atomically, to regular files only."""
 
 from __future__ import annotations
 
 import json
 import os
+import stat
 import tempfile
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -32,9 +34,35 @@ def read_json(path: str | Path) -> Any:
         raise InputError(path, f"invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write to a temp file in the same directory, fsync, then rename: readers never see half a file."""
+def check_output_file(
+    path: str | Path, inputs: Iterable[str | Path | None] = (), input_dirs: Iterable[str | Path | None] = ()
+) -> None:
+    """Refuse (InputError, one line) an output file that writing would break: a symlink, an existing entry that is
+    not a regular file (a directory, a device such as /dev/null, a FIFO), the same file as one of `inputs`, or a
+    path inside one of `input_dirs`. An absent path or an existing regular file passes."""
     path = Path(path)
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        st = None
+    if st is not None and stat.S_ISLNK(st.st_mode):
+        raise InputError(path, "is a symlink; expected a regular file or a new path to write")
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        raise InputError(path, "exists and is not a regular file; expected a regular file or a new path to write")
+    o = path.resolve()
+    for src in (Path(p) for p in inputs if p is not None):
+        if src.resolve() == o or (st is not None and src.exists() and os.path.samefile(src, path)):
+            raise InputError(path, f"is the input {src}; write the output to another file")
+    for d in (Path(p) for p in input_dirs if p is not None):
+        if d.resolve() in o.parents:
+            raise InputError(path, f"is inside the input directory {d}; write the output outside it")
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write to a temp file in the same directory, fsync, then rename: readers never see half a file. Only a new
+    path or an existing regular file is replaced (`check_output_file`), never a symlink, a device or a FIFO."""
+    path = Path(path)
+    check_output_file(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:

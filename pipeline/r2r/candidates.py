@@ -135,12 +135,14 @@ def relative_heading(heading_rad: float, agent_heading_rad: float) -> float:
 
 
 def write_scan_candidates(data_dir, scan: str, output) -> str:
-    """`navgpt2 candidates`: every included viewpoint's candidates of `scan` as JSON; returns the summary line."""
+    """`navgpt2 candidates`: every included viewpoint's candidates of `scan` as JSON at `output` (outside the data
+    dir's connectivity/ and annotations/: `check_output_file`); returns the summary line."""
     from pipeline.common.errors import InputError
-    from pipeline.common.jsonio import atomic_write_json
+    from pipeline.common.jsonio import atomic_write_json, check_output_file
     from pipeline.r2r.datadir import DataDir
 
     data = DataDir(data_dir)
+    check_output_file(output, (), [data.connectivity_dir, data.annotations_dir])
     if not data.has_scan(scan):
         raise InputError(data.connectivity_path(scan), f"unknown scan {scan!r}")
     cands = scan_candidates(data.graph(scan))

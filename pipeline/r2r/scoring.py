@@ -55,12 +55,14 @@ def format_table(report: Report) -> str:
 
 
 def evaluate_predictions_job(predictions, data_dir, split: str, output=None, allow_partial: bool = False) -> str:
-    """`navgpt2 evaluate --predictions`: score a predictions file; write the metrics JSON to `output` if given;
-    returns the table (and how many episodes had no prediction, with `allow_partial`)."""
-    from pipeline.common.jsonio import atomic_write_json
+    """`navgpt2 evaluate --predictions`: score a predictions file; write the metrics JSON to `output` if given (not
+    an input: `check_output_file`, refused before scoring); returns the table (and how many episodes had no prediction, with `allow_partial`)."""
+    from pipeline.common.jsonio import atomic_write_json, check_output_file
     from pipeline.r2r.predictions import read_predictions
 
     data = DataDir(data_dir)
+    if output is not None:
+        check_output_file(output, [predictions], [data.connectivity_dir, data.annotations_dir])
     episodes = data.episodes(split)
     trajs, missing = read_predictions(predictions, episodes, data.graph, allow_partial=allow_partial)
     report = score_trajectories(split, trajs, episodes, data, missing)
