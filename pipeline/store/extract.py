@@ -11,7 +11,8 @@ Order of writes (why a SIGKILL at any moment is safe):
 3. units whose `done` flag is unset are computed; each writes its chunk, then its flag (chunks are atomic);
 4. manifest updated and `pending` removed, then metadata consolidated.
 Re-running the same command finds `_pending.json`, redoes (2) and continues (3), skipping every unit a killed
-run finished. The finished store, arrays and manifest, depends only on the inputs and the completed commands.
+run finished. A first extraction that fails before its plan is written leaves no store behind. The finished
+store, arrays and manifest, depends only on the inputs and the completed commands.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import dataclasses
 import errno
 import json
 import logging
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -195,17 +197,25 @@ def run_extract(cfg: ExtractConfig) -> ExtractSummary:
 
     fingerprint = backbone_fingerprint(backbone_dir, cfg.backbone)
     source_fp = source_fingerprint(cfg.images, cfg.data_dir)  # validates --images before the store is touched
+    created, drop = not store.exists(), False
     try:
-        if not store.exists():
+        if created:
             create_store(store, fingerprint["d_model"])
         with store_lock(store):
-            return _extract_locked(cfg, data, backbone_dir, (fingerprint, source_fp), t_start)
+            try:
+                return _extract_locked(cfg, data, backbone_dir, (fingerprint, source_fp), t_start)
+            except BaseException:
+                drop = created and not (store / PENDING_FILE).exists()  # the empty skeleton this run made
+                raise
     except OSError as e:
         if e.errno != errno.ENOSPC:
             raise
         raise InputError(
             store, "no space left on device; free some and re-run the same command to resume (finished units are kept)"
         ) from None
+    finally:
+        if drop:
+            shutil.rmtree(store, ignore_errors=True)
 
 
 def _extract_locked(cfg: ExtractConfig, data: DataDir, backbone_dir: Path, fps: tuple[dict, dict], t_start: float):

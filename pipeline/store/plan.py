@@ -20,6 +20,7 @@ from pipeline.r2r.candidates import viewpoint_candidates
 from pipeline.r2r.datadir import DataDir
 from pipeline.store.checksums import chunk_present, compressors
 from pipeline.store.latents import N_QUERY, STORAGE_DTYPE, TEXT_HASH, text_hash, token_chunk_rows, view_chunk_rows
+from pipeline.vlm.prompts import NAV_TOKENS
 
 KEY_CHUNK = 1 << 16
 
@@ -117,14 +118,20 @@ def _repair_texts(group, data: DataDir, splits: list[str], chunks: list[int], cs
 
 def _checked_texts(split: str, data: DataDir, group) -> list[tuple[str, str]]:
     """(instr_id, text) of the split's instructions not yet in the store. Refuses, naming the annotation file and
-    the instr_id, an instr_id already in the store with another text (its latents would be stale; a store without
-    text hashes, made before them, cannot tell)."""
+    the instr_id, a text holding one of NavGPT-2's special tokens (it would break the prompt's markers) and an
+    instr_id already in the store with another text (its latents would be stale; a store without text hashes,
+    made before them, cannot tell)."""
     ann = data.annotation_path(split)
     ids = [str(i) for i in group["instructions/instr_id"][:]]
     hashes = [str(h) for h in group[TEXT_HASH][:]] if TEXT_HASH in group else [""] * len(ids)
     have = dict(zip(ids, hashes, strict=True))
     new = []
     for ep in data.episodes(split):
+        bad = [t for t in NAV_TOKENS if t in ep.instruction]
+        if bad:
+            raise InputError(
+                ann, f"instruction holds the reserved token {bad[0]!r}", record=ep.instr_id, field="instructions"
+            )
         if ep.instr_id not in have:
             new.append((ep.instr_id, ep.instruction))
         elif have[ep.instr_id] and have[ep.instr_id] != text_hash(ep.instruction):
@@ -138,7 +145,7 @@ def _checked_texts(split: str, data: DataDir, group) -> list[tuple[str, str]]:
 
 
 def make_plan(split: str, data: DataDir, group, identity: dict, backbone_dir: Path) -> dict:
-    """The plan of extracting `split` into `group` (see the module docstring); refuses a changed instruction text
+    """The plan of extracting `split` into `group` (see the module docstring); refuses bad instruction texts
     (`_checked_texts`) before anything is written."""
     from pipeline.vlm.loading import instruction_token_counts
 

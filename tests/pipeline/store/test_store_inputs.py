@@ -1,5 +1,5 @@
-"""Annotation texts and lost chunks (issue 39): a store never serves latents of another text or reads a deleted
-latent chunk as zeros."""
+"""Annotation texts and lost chunks (issue 39): a store never serves latents of another text, reads a deleted
+chunk as zeros, or leaves a skeleton after a failed first run."""
 
 from __future__ import annotations
 
@@ -167,3 +167,24 @@ def test_extension_into_a_deleted_chunk_keeps_the_older_rows(small_store, world,
     a, b = LatentStore(small_store), LatentStore(intact)
     for iid in b.instr_row:
         np.testing.assert_allclose(a.instruction_latents(iid), b.instruction_latents(iid), atol=2e-3, rtol=2e-3)
+
+
+# ---------------------------------------------------------------- case 8: NavGPT-2's markers in a text
+
+
+@pytest.mark.parametrize("token", ["[INST]", "[/INST]", "[IMG]", "<image>"])
+def test_reserved_token_in_an_instruction_is_one_line_and_no_store(world, tiny_backbone, tmp_path, token):
+    store = tmp_path / "s.zarr"
+    ann = _edit(world, "train", 3, f"walk {token} to the door", instr=1)
+    line = _one_line(CliRunner().invoke(app, _args(world, store, tiny_backbone)))
+    assert str(ann) in line and "record 3_1" in line and f"reserved token {token!r}" in line
+    assert not store.exists() and not list(tmp_path.glob(".s.zarr*"))
+
+
+def test_failed_extension_keeps_the_existing_store(world, tiny_backbone, tmp_path):
+    store = tmp_path / "s.zarr"
+    _extract(world, store, tiny_backbone, "train")
+    before = _tree(store)
+    _edit(world, "val_seen", 0, "go [/INST] now")
+    line = _one_line(CliRunner().invoke(app, _args(world, store, tiny_backbone, "val_seen")))
+    assert "record 100_0" in line and _tree(store) == before
