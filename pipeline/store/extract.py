@@ -11,8 +11,9 @@ Order of writes (why a SIGKILL at any moment is safe):
 3. units whose `done` flag is unset are computed; each writes its chunk, then its flag (chunks are atomic);
 4. manifest updated and `pending` removed, then metadata consolidated.
 Re-running the same command finds `_pending.json`, redoes (2) and continues (3), skipping every unit a killed
-run finished. A first extraction that fails before its plan is written leaves no store behind. The finished
-store, arrays and manifest, depends only on the inputs and the completed commands.
+run finished; a plan whose instruction texts no longer match the annotation file (the user fixed it) is rolled
+back and made anew instead (`plan.roll_back`). A first extraction that fails before its plan is written leaves
+no store behind. The finished store, arrays and manifest, depends only on the inputs and the completed commands.
 """
 
 from __future__ import annotations
@@ -33,7 +34,14 @@ from pipeline.common.precision import default_compute_dtype
 from pipeline.r2r.datadir import DataDir
 from pipeline.store.latents import IDENTITY_KEYS, MANIFEST_FILE, N_QUERY, SCHEMA_VERSION, STORAGE_DTYPE
 from pipeline.store.lock import LOCK_FILE, store_lock
-from pipeline.store.plan import create_store, make_plan, pending_units, split_views  # noqa: F401 (re-exported)
+from pipeline.store.plan import (  # noqa: F401 (split_views re-exported)
+    create_store,
+    make_plan,
+    pending_units,
+    roll_back,
+    split_views,
+    stale_plan,
+)
 from pipeline.store.provenance import backbone_fingerprint, code_version, file_sha256
 from pipeline.vlm.prompts import INSTRUCTION_TEMPLATE, VIEW_QUERY, view_prompt
 
@@ -237,7 +245,11 @@ def _extract_locked(cfg: ExtractConfig, data: DataDir, backbone_dir: Path, fps: 
                 pending_path,
                 f"an interrupted extraction of split {plan.get('split')!r} with other settings; re-run that command first",
             )
-    else:
+    if resumed and stale_plan(plan, data):
+        log.info("%s: the annotations changed since the interrupted run planned; planning anew", store)
+        roll_back(group, plan)
+        resumed = False
+    if not resumed:
         plan = make_plan(cfg.split, data, group, identity, backbone_dir)
         atomic_write_json(pending_path, plan, indent=None)
         group.attrs["pending"] = cfg.split

@@ -23,6 +23,9 @@ from pipeline.store.latents import N_QUERY, STORAGE_DTYPE, TEXT_HASH, text_hash,
 from pipeline.vlm.prompts import NAV_TOKENS
 
 KEY_CHUNK = 1 << 16
+# Most latent rows (LLM tokens between the markers) one instruction may have; R2R's longest has under 200. A
+# longer one is refused before anything is written: the LLM's attention over it would not fit in memory.
+MAX_INSTRUCTION_TOKENS = 512
 
 
 class Unit(NamedTuple):
@@ -146,7 +149,7 @@ def _checked_texts(split: str, data: DataDir, group) -> list[tuple[str, str]]:
 
 def make_plan(split: str, data: DataDir, group, identity: dict, backbone_dir: Path) -> dict:
     """The plan of extracting `split` into `group` (see the module docstring); refuses bad instruction texts
-    (`_checked_texts`) before anything is written."""
+    (`_checked_texts`) and one of more than `MAX_INSTRUCTION_TOKENS` tokens before anything is written."""
     from pipeline.vlm.loading import instruction_token_counts
 
     have_views = set(
@@ -160,6 +163,14 @@ def make_plan(split: str, data: DataDir, group, identity: dict, backbone_dir: Pa
     new_views = [k for k in split_views(data, split) if k not in have_views]
     new_instr = _checked_texts(split, data, group)
     lengths = instruction_token_counts(backbone_dir, [t for _, t in new_instr]) if new_instr else []
+    for (iid, _), n in zip(new_instr, lengths, strict=True):
+        if n > MAX_INSTRUCTION_TOKENS:
+            raise InputError(
+                data.annotation_path(split),
+                f"instruction of {n} tokens, at most {MAX_INSTRUCTION_TOKENS}; shorten it",
+                record=iid,
+                field="instructions",
+            )
     n_views0 = int(group["views/latents"].shape[0])
     offsets0 = group["instructions/offsets"][:]
     manifest = dict(group.attrs).get("manifest") or {}
@@ -182,6 +193,42 @@ def make_plan(split: str, data: DataDir, group, identity: dict, backbone_dir: Pa
         "repair": repair,
         "repair_texts": texts,
     }
+
+
+def stale_plan(plan: dict, data: DataDir) -> bool:
+    """Whether a saved plan's instruction texts differ from the annotation file's now (it was edited since)."""
+    texts = {ep.instr_id: ep.instruction for ep in data.episodes(plan["split"])}
+    return any(texts.get(i) != t for i, t, _ in plan["instructions"])
+
+
+def roll_back(group, plan: dict) -> None:
+    """Undo what `pending_units` did for `plan`: arrays back to the rows before it, the flags of its new chunks
+    dropped and the flag of a chunk it shared with older rows set to an older epoch, so that a new plan of the
+    same epoch recomputes every row the old one planned. Idempotent; rows before the plan are untouched."""
+    epoch = plan["epoch"]
+    v0, t0, i0 = plan["views_before"], plan["tokens_before"], plan["instructions_before"]
+    for name, n in (
+        ("views/latents", v0),
+        ("views/scan", v0),
+        ("views/viewpoint", v0),
+        ("views/view_index", v0),
+        ("instructions/latents", t0),
+        ("instructions/instr_id", i0),
+        ("instructions/offsets", i0 + 1),
+        (TEXT_HASH, i0),
+    ):
+        if name in group:
+            arr = group[name]
+            arr.resize((n, *arr.shape[1:]))
+    for done, n_rows, cs in (
+        ("views/done", v0, group["views/latents"].chunks[0]),
+        ("instructions/done", t0, group["instructions/latents"].chunks[0]),
+    ):
+        flags = group[done]
+        n_chunks = -(-n_rows // cs)
+        flags.resize((min(n_chunks, flags.shape[0]),))
+        if n_rows % cs and n_chunks <= flags.shape[0] and flags[n_chunks - 1] == epoch:
+            flags[n_chunks - 1] = epoch - 1  # >= 1: rows before the plan mean an earlier extraction
 
 
 def pending_units(group, plan: dict) -> tuple[list[Unit], int]:

@@ -97,7 +97,7 @@ def instruction_token_counts(backbone_dir: str | Path, instructions: Sequence[st
     tokenizer = AutoTokenizer.from_pretrained(stage1_base(backbone_dir) or Path(backbone_dir), local_files_only=True)
     tokenizer.add_tokens(_nav_added_tokens(), special_tokens=True)
     inst_ids = tokenizer.convert_tokens_to_ids([prompts.INST_START, prompts.INST_END])
-    enc = tokenizer([prompts.instruction_prompt(s) for s in instructions])["input_ids"]
+    enc = tokenizer([prompts.instruction_prompt(s) for s in instructions], verbose=False)["input_ids"]
     counts = []
     for ids, text in zip(enc, instructions, strict=True):
         s, e = marker_span(ids, inst_ids, text)

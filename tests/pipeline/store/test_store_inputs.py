@@ -1,5 +1,5 @@
 """Annotation texts and lost chunks (issue 39): a store never serves latents of another text, reads a deleted
-chunk as zeros, or leaves a skeleton after a failed first run."""
+chunk as zeros, replays a plan of texts the user has since fixed, or leaves a skeleton after a failed first run."""
 
 from __future__ import annotations
 
@@ -16,8 +16,10 @@ from typer.testing import CliRunner
 from cli import app
 from pipeline.common.errors import InputError
 from pipeline.store import latents as store_module
+from pipeline.store import units as units_module
 from pipeline.store.extract import ExtractConfig, run_extract
 from pipeline.store.latents import TEXT_HASH, LatentStore
+from pipeline.store.plan import MAX_INSTRUCTION_TOKENS
 
 SMALL = 32 * 128 * 2 * 8  # 8 views, 8 tokens x 4 per chunk: several chunks in the feature world
 
@@ -165,6 +167,47 @@ def test_extension_into_a_deleted_chunk_keeps_the_older_rows(small_store, world,
     _extract(world, small_store, tiny_backbone, "val_seen")
     _extract(world, intact, tiny_backbone, "val_seen")
     a, b = LatentStore(small_store), LatentStore(intact)
+    for iid in b.instr_row:
+        np.testing.assert_allclose(a.instruction_latents(iid), b.instruction_latents(iid), atol=2e-3, rtol=2e-3)
+
+
+# ---------------------------------------------------------------- case 4: an over-long instruction
+
+
+def test_over_long_instruction_is_refused_and_a_fixed_file_extracts(world, tiny_backbone, tmp_path):
+    store = tmp_path / "s.zarr"
+    ann = _edit(world, "train", 2, "walk " * 50_000)
+    line = _one_line(CliRunner().invoke(app, _args(world, store, tiny_backbone)))
+    assert str(ann) in line and "record 2_0" in line and f"at most {MAX_INSTRUCTION_TOKENS}" in line
+    assert not store.exists()  # a failed first extraction leaves nothing
+    _edit(world, "train", 2, "walk past the sofa")
+    assert CliRunner().invoke(app, _args(world, store, tiny_backbone)).exit_code == 0
+    assert LatentStore(store).instruction_latents("2_0", "walk past the sofa").shape[0] > 0
+
+
+def test_plan_of_texts_fixed_since_is_made_anew(world, tiny_backbone, tmp_path, monkeypatch):
+    """A run dies inside its units (out of memory, say); the user fixes an annotation; the re-run must extract
+    the fixed text, equal to a clean run of it, not replay the old plan."""
+    store, clean = tmp_path / "s.zarr", tmp_path / "clean.zarr"
+    _extract(world, store, tiny_backbone, "train")
+    _edit(world, "val_seen", 1, "AN ODD TEXT THAT KILLS THE MODEL")
+    real = units_module._token_unit
+
+    def dies(ctx, chunk, lo):
+        raise MemoryError("simulated")
+
+    monkeypatch.setattr(units_module, "_token_unit", dies)
+    with pytest.raises(MemoryError):
+        _extract(world, store, tiny_backbone, "val_seen")
+    assert (store / "_pending.json").is_file()
+    monkeypatch.setattr(units_module, "_token_unit", real)
+    _edit(world, "val_seen", 1, "A FIXED TEXT")
+    _extract(world, store, tiny_backbone, "val_seen")
+    _extract(world, clean, tiny_backbone, "train")
+    _extract(world, clean, tiny_backbone, "val_seen")
+    a, b = LatentStore(store), LatentStore(clean)
+    assert a.instr_row == b.instr_row and a.text_hashes == b.text_hashes
+    np.testing.assert_array_equal(a.offsets, b.offsets)
     for iid in b.instr_row:
         np.testing.assert_allclose(a.instruction_latents(iid), b.instruction_latents(iid), atol=2e-3, rtol=2e-3)
 
