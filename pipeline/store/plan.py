@@ -100,7 +100,8 @@ def _damaged(group, latents: str, done: str, n_rows: int) -> list[int]:
 
 
 def _repair_texts(group, data: DataDir, splits: list[str], chunks: list[int], cs: int) -> dict[str, str]:
-    """Instruction texts of every instruction overlapping the token chunks to repair, from the store's splits."""
+    """Instruction texts of every instruction overlapping the token chunks to repair, from the store's splits;
+    refuses one whose text is not the one extracted (its stored text hash differs)."""
     if not chunks:
         return {}
     offsets, ids = group["instructions/offsets"][:], group["instructions/instr_id"][:]
@@ -116,6 +117,15 @@ def _repair_texts(group, data: DataDir, splits: list[str], chunks: list[int], cs
             group.store.root,
             f"cannot recompute damaged token chunks: instruction {missing[0]} is in no split of the data dir",
         )
+    if TEXT_HASH in group:
+        stored = dict(zip((str(i) for i in ids), (str(h) for h in group[TEXT_HASH][:]), strict=True))
+        changed = sorted(i for i, t in texts.items() if stored[i] not in ("", text_hash(t)))
+        if changed:
+            raise InputError(
+                group.store.root,
+                f"cannot recompute damaged token chunks: the text of instruction {changed[0]} changed since it was "
+                "extracted; re-extract into a new --store",
+            )
     return texts
 
 

@@ -171,6 +171,14 @@ def test_extension_into_a_deleted_chunk_keeps_the_older_rows(small_store, world,
         np.testing.assert_allclose(a.instruction_latents(iid), b.instruction_latents(iid), atol=2e-3, rtol=2e-3)
 
 
+def test_repair_refuses_an_instruction_whose_text_changed(small_store, world, tiny_backbone):
+    """Rewriting a deleted token chunk recomputes train's instructions from the data dir: not from edited texts."""
+    (small_store / "instructions" / "latents" / "c" / "0" / "0").unlink()
+    _edit(world, "train", 0, "a text edited since")
+    with pytest.raises(InputError, match=r"ref.zarr: cannot recompute .* instruction 0_0 changed since"):
+        _extract(world, small_store, tiny_backbone, "val_seen")
+
+
 # ---------------------------------------------------------------- case 4: an over-long instruction
 
 
