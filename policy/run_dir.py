@@ -1,7 +1,9 @@
 """A training run directory: its metrics log, learning curve, resume and warm start.
 
 Files besides the checkpoints (`policy.checkpoint`): metrics.jsonl (one JSON line per evaluation: iteration,
-mean loss, metrics per split) and learning_curve.png, both rewritten atomically.
+mean loss, metrics per split) and learning_curve.png, both rewritten atomically. A run holds the directory's
+writer lock (`_lock.json`, the store's `pipeline.store.lock`) from before it first writes until it exits: a
+second run on the same directory refuses with one line naming the holder; a dead holder's lock is taken over.
 """
 
 from __future__ import annotations
@@ -9,6 +11,8 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import math
+from contextlib import ExitStack
 from pathlib import Path
 
 import torch
@@ -18,6 +22,7 @@ from pipeline.common.config import to_dict
 from pipeline.common.errors import InputError
 from pipeline.common.jsonio import atomic_write_bytes
 from pipeline.store.latents import LatentStore
+from pipeline.store.lock import LOCK_FILE, store_lock
 from policy.checkpoint import LAST, OPT, check_store, load_training_state, read_weights
 from policy.config import TrainConfig
 from policy.model import GASAPolicy
@@ -111,13 +116,67 @@ def init_weights(model: GASAPolicy, cfg: TrainConfig, latents: LatentStore) -> N
     model.load_state_dict(tensors)
 
 
-def new_run_dir(out: Path, latents: LatentStore) -> None:
-    """Create `out` for a fresh run; refuse one inside the store (the store's files must never change)."""
+def _lock_run(out: Path, held: ExitStack) -> None:
+    """Hold `out`'s writer lock until `held` closes; a live holder is the one-line InputError naming it."""
+    try:
+        held.enter_context(store_lock(out))
+    except InputError:
+        try:
+            h = json.loads((out / LOCK_FILE).read_text())
+        except (OSError, ValueError):
+            h = {}
+        h = h if isinstance(h, dict) else {}
+        raise InputError(
+            out,
+            f"another train-policy run holds this run directory (pid {h.get('pid', '?')} on host "
+            f"{h.get('host', '?')}, lock file {LOCK_FILE}); wait for it to finish or choose another --out",
+        ) from None
+
+
+def _refuse_finished(out: Path, resume: bool) -> None:
+    if not resume and ((out / LAST).exists() or (out / OPT).exists()):
+        raise InputError(out, "already holds a training run; pass resume=True to continue it or choose a new directory")
+
+
+def open_run(
+    out: Path,
+    cfg: TrainConfig,
+    latents: LatentStore,
+    model: GASAPolicy,
+    opt: torch.optim.Optimizer,
+    resume: bool,
+    held: ExitStack,
+) -> dict:
+    """The loop state a run starts from, with `out` locked until `held` closes: `resume_run` from out/last.* when
+    `resume` and a training state is there, else a fresh run (optionally `init_from`) in a new or unfinished
+    directory; a directory holding a finished run without `resume`, or held by a live run, is refused."""
+    if resume and (out / OPT).exists():
+        _lock_run(out, held)
+        loop = resume_run(out, cfg, latents, model, opt)
+        for stale in out.glob(".*.tmp"):  # temp files of `atomic_write_bytes` in a process that was killed
+            stale.unlink(missing_ok=True)
+        return loop
+    # with resume=True and no training state yet (killed before the first checkpoint): start over
+    _refuse_finished(out, resume)
+    if cfg.init_from:
+        init_weights(model, cfg, latents)
+    new_run_dir(out, latents, held, resume)
+    return {"iteration": 0, "best": -math.inf, "best_iteration": 0, "best_metrics": {}, "loss_sum": 0.0, "loss_n": 0}
+
+
+def new_run_dir(out: Path, latents: LatentStore, held: ExitStack, resume: bool = False) -> None:
+    """Create `out` for a fresh run, lock it until `held` closes, and start its metrics log; refuse one inside the
+    store (the store's files must never change) or one that holds a finished run (checked again under the lock)."""
     o, s = out.resolve(), latents.path.resolve()
     if o == s or s in o.parents:
         raise InputError(out, f"is inside the latent store {latents.path}; choose a run directory outside it")
     try:
         out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(out, f"cannot write the run directory ({e.strerror or e})") from None
+    _lock_run(out, held)
+    _refuse_finished(out, resume)
+    try:
         (out / METRICS_FILE).write_text("")
     except OSError as e:
         raise InputError(out, f"cannot write the run directory ({e.strerror or e})") from None

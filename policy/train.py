@@ -22,9 +22,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-import math
 import os
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,8 +40,6 @@ from pipeline.r2r.metrics import METRIC_KEYS
 from pipeline.store.latents import LatentStore
 from policy.checkpoint import (
     BEST,
-    LAST,
-    OPT,
     save_checkpoint,
     save_weights,
     write_config,
@@ -52,7 +50,7 @@ from policy.model import GASAPolicy
 from policy.predict import predict, score_predictions
 from policy.replay import DecisionLog, replay_loss
 from policy.rollout import RolloutResult, rollout
-from policy.run_dir import METRICS_FILE, init_weights, new_run_dir, resume_run, write_curve
+from policy.run_dir import METRICS_FILE, open_run, write_curve
 
 log = logging.getLogger(__name__)
 
@@ -241,26 +239,13 @@ def train_policy(
     torch.manual_seed(cfg.seed)
     model = GASAPolicy(cfg.policy, latents.d_model).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
-    if resume and (out / OPT).exists():
-        loop = resume_run(out, cfg, latents, model, opt)
-        for stale in out.glob(".*.tmp"):  # temp files of `atomic_write_bytes` in a process that was killed
-            stale.unlink(missing_ok=True)
-    else:  # with resume=True and no training state yet (killed before the first checkpoint): start over
-        if not resume and ((out / LAST).exists() or (out / OPT).exists()):
-            raise InputError(
-                out, "already holds a training run; pass resume=True to continue it or choose a new directory"
-            )
-        if cfg.init_from:
-            init_weights(model, cfg, latents)
-        new_run_dir(out, latents)
-        loop = {
-            "iteration": 0,
-            "best": -math.inf,
-            "best_iteration": 0,
-            "best_metrics": {},
-            "loss_sum": 0.0,
-            "loss_n": 0,
-        }
+    with ExitStack() as held:  # the run directory's lock, released on every exit
+        loop = open_run(out, cfg, latents, model, opt, resume, held)
+        return _train_loop(cfg, out, latents, data, env, model, opt, loop, train_eps, aug_eps, progress)
+
+
+def _train_loop(cfg, out, latents, data, env, model, opt, loop, train_eps, aug_eps, progress) -> TrainSummary:
+    """The iterations after `loop["iteration"]` of the run that holds `out` (steps 1-3 of the module docstring)."""
     write_config(out, cfg, latents)
     start, episodes, train_s = loop["iteration"], 0, 0.0
     last_loss, final_metrics = float("nan"), {}

@@ -496,6 +496,38 @@ def _(root, request):
     return _eval_to(root, ann, str(ann), "inside the input directory")
 
 
+def _hold_lock(run: Path, request) -> int:
+    """A live process holding `run`'s writer lock for the test (killed at teardown); returns its pid."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, time; from pipeline.store.lock import store_lock\n"
+        "with store_lock(sys.argv[1]):\n    print('held', flush=True); time.sleep(120)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code, str(run)], stdout=subprocess.PIPE, text=True)
+    request.addfinalizer(lambda: (proc.kill(), proc.wait()))
+    assert proc.stdout.readline().strip() == "held"
+    return proc.pid
+
+
+@case("train_run_dir_held_by_a_live_run")
+def _(root, request):
+    """A second fresh run on a directory whose first run has not yet saved a checkpoint."""
+    c = _train(root, "out/run", "another train-policy run holds this run directory")
+    (root / "out" / "run").mkdir(parents=True)
+    (root / "out" / "run" / "metrics.jsonl").write_text("")
+    pid = _hold_lock(root / "out" / "run", request)
+    return c._replace(keyword=f"{c.keyword} \\(pid {pid} ", output=root / "nothing-written")
+
+
+@case("resume_run_dir_held_by_a_live_run")
+def _(root, request):
+    c = _resume(root, "run", "another train-policy run holds this run directory")
+    pid = _hold_lock(root / "run", request)
+    return c._replace(keyword=f"{c.keyword} \\(pid {pid} ")
+
+
 @case("eval_checkpoint_truncated")
 def _(root, request):
     c = _eval(root, "best.safetensors", "not a safetensors checkpoint")
