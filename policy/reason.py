@@ -145,6 +145,10 @@ def run_reason(
 ) -> ReasonReport:
     if limit < 0:
         raise InputError("--limit", f"expected >= 0, got {limit}")
+    if cfg.out is not None:  # its own earlier pages may be rewritten; nothing else, and never an input's files
+        from pipeline.vlm.backbone_dir import check_out_dir
+
+        check_out_dir(cfg.out, "reasoning.jsonl", [cfg.store, cfg.data_dir])
     from pipeline.store.units import make_source
     from pipeline.vlm import backbone as vlm_mod
     from pipeline.vlm.prompts import direction_word

@@ -605,6 +605,29 @@ def _(root, request):
     return Case(args, "store", "episode nosuch_0 is in none of the store's splits", out)
 
 
+def _reason_to(root: Path, out: Path, bad: str, keyword: str) -> Case:
+    c = CASES.cases["reason_unknown_episode"](root, None)
+    return c._replace(args=[*c.args[:-1], str(out)], bad=bad, keyword=keyword, output=root / "nothing-written")
+
+
+@case("reason_out_foreign_dir")
+def _(root, request):
+    (root / "mine").mkdir()
+    (root / "mine" / "notes.txt").write_text("x")
+    return _reason_to(root, root / "mine", "mine", "non-empty directory without reasoning.jsonl")
+
+
+@case("reason_out_inside_the_store")
+def _(root, request):
+    return _reason_to(root, root / "store" / "pages", "store/pages", "overlaps the input")
+
+
+@case("reason_out_is_a_file")
+def _(root, request):
+    (root / "pages").write_text("x")
+    return _reason_to(root, root / "pages", "pages", "not a directory")
+
+
 # ---------------------------------------------------------------- extract into an unwritable place
 # (an OSError from zarr: cli.py `_cli` turns it into one line)
 
