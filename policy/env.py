@@ -110,7 +110,8 @@ class NavEnv:
         """[L, d] float32 unit vectors of the instruction's token latents, each first averaged with its neighbours
         over `window` tokens (`policy.match.phrase_means`), cached per instruction."""
         return self._unit_text.get(
-            (ep.instr_id, window), lambda: unit_rows(phrase_means(self.store.instruction_latents(ep.instr_id), window))
+            (ep.instr_id, window),
+            lambda: unit_rows(phrase_means(self.store.instruction_latents(ep.instr_id, ep.instruction), window)),
         )
 
     def move(self, st: EpisodeState, target: str) -> None:
@@ -127,7 +128,7 @@ class NavEnv:
 
     def instruction_latents(self, episodes: list[Episode]) -> list[np.ndarray]:
         """[L_i, d] float16 per episode."""
-        return [self.store.instruction_latents(ep.instr_id) for ep in episodes]
+        return [self.store.instruction_latents(ep.instr_id, ep.instruction) for ep in episodes]
 
 
 def expert_action(st: EpisodeState, node_ids: list[str]) -> int:

@@ -33,8 +33,10 @@ PINS = {
     "MKL_CBWR": "COMPATIBLE,STRICT",
     "ONEDNN_MAX_CPU_ISA": "SSE41",
     "NAVGPT2_BF16": "0",
-    "OMP_NUM_THREADS": "2",  # torch's default thread count; in-process extraction runs its model on one
 }
+# torch's thread count in reproducible mode, set when torch has not loaded yet (a process that loaded torch
+# first keeps its own, and records it); in-process extraction runs its model on one thread
+THREADS = {"OMP_NUM_THREADS": "2"}
 
 
 def mode() -> str:
@@ -54,6 +56,8 @@ def apply() -> str:
                 ENV, f"reproducible needs {', '.join(f'{k}={v}' for k, v in missing.items())} before torch loads"
             )
         os.environ.update(PINS)
+        if "torch" not in sys.modules:
+            os.environ.update(THREADS)
     return current
 
 

@@ -52,6 +52,9 @@ def create_store(path: Path, d_model: int) -> None:
 
     from pipeline.store.lock import pid_alive
 
+    blocker = next((p for p in (path.parent, *path.parent.parents) if p.exists() and not p.is_dir()), None)
+    if blocker is not None:
+        raise InputError(blocker, f"is a file, not a directory: cannot create the store {path} inside it")
     path.parent.mkdir(parents=True, exist_ok=True)
     for old in path.parent.glob(f".{path.name}.creating-*"):  # left by a creator killed before its rename
         pid = old.name.rpartition("-")[2]
