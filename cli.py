@@ -122,9 +122,15 @@ def evaluate(
     if checkpoint is not None:
         from policy.predict import evaluate_checkpoint_job
 
+        if allow_partial:
+            raise InputError("--allow-partial", "goes with --predictions (a checkpoint's rollout covers the split)")
+
         typer.echo(evaluate_checkpoint_job(checkpoint, store, data_dir, split, blind=blind, output=output))
     else:
         from pipeline.r2r.scoring import evaluate_predictions_job
+
+        if blind is not None:
+            raise InputError("--blind", "goes with --checkpoint (a predictions file is scored as it is)")
 
         typer.echo(evaluate_predictions_job(predictions, data_dir, split, output=output, allow_partial=allow_partial))
 

@@ -30,7 +30,7 @@ from safetensors.torch import save as st_save
 from pipeline.common import numerics
 from pipeline.common.config import to_dict
 from pipeline.common.errors import InputError
-from pipeline.common.jsonio import atomic_write_bytes
+from pipeline.common.jsonio import atomic_write_bytes, check_input_file
 from pipeline.store.latents import LatentStore
 from policy.config import TrainConfig, saved_train_config
 from policy.model import GASAPolicy
@@ -112,10 +112,10 @@ def write_config(run_dir: Path, cfg: TrainConfig, store: LatentStore) -> None:
 
 def read_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], CheckpointMeta]:
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(path, "checkpoint not found") from None
+    if not path.exists():
+        raise InputError(path, "checkpoint not found")
+    check_input_file(path, "a safetensors checkpoint")
+    raw = path.read_bytes()
     try:
         tensors = st_load(raw)
         header_len = int.from_bytes(raw[:8], "little")

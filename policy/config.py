@@ -17,6 +17,8 @@ from pipeline.common.config import build, load
 from pipeline.common.errors import InputError, check_bool, check_int, check_number
 from pipeline.common.precision import bf16_is_fast
 
+BEST_METRICS = ("SR", "OSR", "SPL", "nDTW", "sDTW", "CLS")  # of pipeline.r2r.metrics.METRIC_KEYS: higher is better
+
 MODES = ("bc+dagger", "bc")
 LR_SCHEDULES = ("constant", "cosine")
 DAGGER_FEEDBACKS = ("sample", "expl_sample")
@@ -178,6 +180,22 @@ class TrainConfig:
         check_number(self.expl_max_ratio, WHERE, "expl_max_ratio", "a number in [0, 1]", 0.0, 1.0)
         check_number(self.expert_mix, WHERE, "expert_mix", "a probability in [0, 1]", 0.0, 1.0)
         check_number(self.train_fraction, WHERE, "train_fraction", "a fraction in (0, 1]", 0.0, 1.0, low_open=True)
+        if self.policy.step_table <= self.max_steps:  # a node's step id runs to max_steps
+            raise InputError(
+                WHERE,
+                f"policy.step_table={self.policy.step_table} must exceed max_steps={self.max_steps} "
+                "(one row per step id)",
+                field="policy.step_table",
+            )
+        if self.best_metric not in BEST_METRICS:  # it used to fail at the first evaluation, after training
+            raise InputError(
+                WHERE,
+                f"expected one of {', '.join(BEST_METRICS)} (higher is better), got {self.best_metric!r}",
+                field="best_metric",
+            )
+        repeated = next((x for k, x in enumerate(self.eval_splits) if x in self.eval_splits[:k]), None)
+        if repeated is not None:  # it would be evaluated twice and its metrics logged under one key
+            raise InputError(WHERE, f"split {repeated!r} is given twice", field="eval_splits")
         if self.best_split not in self.eval_splits:
             raise InputError(
                 WHERE, f"{self.best_split!r} is not one of eval_splits {list(self.eval_splits)}", field="best_split"

@@ -25,27 +25,35 @@ class DemoConfig:
 
 
 def run_demo(cfg: DemoConfig, echo=print) -> str:
+    from pipeline.common.errors import check_int
     from pipeline.demo import generate_world
     from pipeline.demo.job import check_size
     from pipeline.r2r.scoring import format_table
-    from pipeline.store.extract import ExtractConfig, run_extract
+    from pipeline.store.extract import ExtractConfig, check_compute, run_extract
     from policy.config import load_train_config
     from policy.predict import evaluate_checkpoint
     from policy.train import train_policy
 
+    # every option is checked before the first stage writes anything
     check_size(cfg.size)
+    check_int(cfg.seed, "--seed", "seed", 0)
+    check_int(cfg.workers, "--workers", "workers", 0)
+    store = cfg.run / "latents.zarr"
+    extract_cfgs = [
+        ExtractConfig(split=s, data_dir=cfg.world, store=store, workers=cfg.workers) for s in EXTRACT_SPLITS
+    ]
+    check_compute(extract_cfgs[0])
+    flags = {"seed": cfg.seed} if cfg.iterations is None else {"seed": cfg.seed, "iterations": cfg.iterations}
+    train_cfg = load_train_config(cfg.preset, flags=flags)
     times: dict[str, float] = {}
     t = time.perf_counter()
     echo(str(generate_world(cfg.world, seed=cfg.seed, size=cfg.size)))
     times["world"] = time.perf_counter() - t
-    store = cfg.run / "latents.zarr"
     t = time.perf_counter()
-    for split in EXTRACT_SPLITS:
-        echo(run_extract(ExtractConfig(split=split, data_dir=cfg.world, store=store, workers=cfg.workers)).paragraph())
+    for extract_cfg in extract_cfgs:
+        echo(run_extract(extract_cfg).paragraph())
     times["extract"] = time.perf_counter() - t
     t = time.perf_counter()
-    flags = {"seed": cfg.seed} if cfg.iterations is None else {"seed": cfg.seed, "iterations": cfg.iterations}
-    train_cfg = load_train_config(cfg.preset, flags=flags)
     summary = train_policy(train_cfg, store, cfg.world, cfg.run / "policy", resume=True)
     echo(summary.table())
     times["train"] = time.perf_counter() - t

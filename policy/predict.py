@@ -11,8 +11,9 @@ from typing import NamedTuple
 
 import torch
 
+from pipeline.common.errors import InputError
 from pipeline.common.jsonio import atomic_write_json, check_output_file
-from pipeline.r2r.annotations import Episode
+from pipeline.r2r.annotations import Episode, has_ground_truth
 from pipeline.r2r.datadir import DataDir
 from pipeline.r2r.predictions import flatten_trajectory
 from pipeline.r2r.scoring import Report, format_table, score_trajectories
@@ -100,32 +101,40 @@ def evaluate_checkpoint(
     out_dir: str | Path | None = None,
     batch_size: int = 16,
     limit: int = 0,
-) -> Report:
+) -> Report | None:
     """Greedy rollouts of a checkpoint over `split`; writes `{split}_predictions.json` and `{split}_metrics.json`
-    into `out_dir` when given. `blind` None = as trained (`TrainConfig.blind`). `limit` > 0
-    keeps the first `limit` episodes."""
+    into `out_dir` when given. `blind` None = as trained (`TrainConfig.blind`). `limit` > 0 keeps the first
+    `limit` episodes. A split without ground truth (R2R test) gets predictions only: the report is None."""
     model, meta, data, episodes, env = open_checkpoint(checkpoint, store, data_dir, split, blind, limit)
     train = meta.train
     preds = predict(model, env, episodes, batch_size=batch_size, bf16=train.bf16, max_steps=train.max_steps)
-    report = score_predictions(split, preds, episodes, data)
+    report = score_predictions(split, preds, episodes, data) if has_ground_truth(episodes) else None
     if out_dir is not None:
         out = Path(out_dir)
         atomic_write_json(out / f"{split}_predictions.json", preds, indent=None)
-        atomic_write_json(out / f"{split}_metrics.json", report.to_json())
+        if report is not None:
+            atomic_write_json(out / f"{split}_metrics.json", report.to_json())
     return report
 
 
 def evaluate_checkpoint_job(checkpoint, store, data_dir, split: str, blind: bool | None = None, output=None) -> str:
     """`navgpt2 evaluate --checkpoint`: predictions and metrics beside `output` (else beside the checkpoint),
     the metrics JSON also at `output` when given; an `output` that is the checkpoint or lies in the store or the
-    data dir's inputs is refused before the rollout (`check_output_file`); returns what the command prints."""
+    data dir's inputs is refused before the rollout (`check_output_file`), and so is an `output` for a split
+    without ground truth (nothing to score: its predictions go beside the checkpoint); returns what it prints."""
     out_dir = Path(output).parent if output else Path(checkpoint).parent
+    data = DataDir(data_dir)
+    if output is not None and data.annotation_path(split).exists() and not has_ground_truth(data.episodes(split)):
+        raise InputError(output, f"split {split!r} has no ground truth, so no metrics to write; leave out --output")
+    dirs = [store, Path(data_dir) / "connectivity", Path(data_dir) / "annotations"]
     if output is not None:
-        dirs = [store, Path(data_dir) / "connectivity", Path(data_dir) / "annotations"]
         check_output_file(output, [checkpoint], dirs)
-        for name in (f"{split}_predictions.json", f"{split}_metrics.json"):
-            check_output_file(out_dir / name, [checkpoint], dirs)
+    for name in (f"{split}_predictions.json", f"{split}_metrics.json"):  # beside the checkpoint too
+        check_output_file(out_dir / name, [checkpoint], dirs)
     report = evaluate_checkpoint(checkpoint, store, data_dir, split, blind=blind, out_dir=out_dir)
+    head = f"predictions -> {out_dir / f'{split}_predictions.json'}"
+    if report is None:
+        return f"{head}\nsplit {split} has no ground truth: predictions written, not scored"
     if output is not None:
         atomic_write_json(output, report.to_json())
-    return f"predictions -> {out_dir / f'{split}_predictions.json'}\n{format_table(report)}"
+    return f"{head}\n{format_table(report)}"

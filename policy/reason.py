@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.common.errors import InputError, check_int, check_number
+from pipeline.r2r.annotations import has_ground_truth
 from pipeline.r2r.candidates import view_heading_elevation
 from pipeline.r2r.datadir import DataDir
 from pipeline.r2r.predictions import flatten_trajectory
@@ -78,8 +79,12 @@ class StepRecord:
 @dataclass
 class ReasonReport:
     steps: list[StepRecord]
-    metrics: dict[str, dict[str, float]]  # instr_id -> episode metrics
+    metrics: dict[str, dict[str, float]]  # instr_id -> episode metrics (none for a split without ground truth)
     files: list[Path] = field(default_factory=list)
+
+    @property
+    def episodes(self) -> int:
+        return len({s.instr_id for s in self.steps})
 
     def agreement_rate(self) -> float:
         """Share of steps where the reasoning commits to something and it is the policy's action."""
@@ -105,7 +110,7 @@ class ReasonReport:
     def summary(self) -> str:
         counts = Counter(s.agreement for s in self.steps)
         lines = [
-            f"{len(self.metrics)} episodes, {len(self.steps)} steps; agreement {100 * self.agreement_rate():.1f}% "
+            f"{self.episodes} episodes, {len(self.steps)} steps; agreement {100 * self.agreement_rate():.1f}% "
             f"({', '.join(f'{k} {counts.get(k, 0)}' for k in AGREEMENTS)})",
             "by step: " + ", ".join(f"{k}: {100 * v:.0f}%" for k, v in self.by_step().items()),
         ]
@@ -121,7 +126,14 @@ class ReasonReport:
 
 
 def _episodes(data: DataDir, store: LatentStore, instr_ids: list[str] | None, split: str | None, limit: int):
+    if instr_ids and split is not None:
+        raise InputError("--episode/--split", "give episode ids or a split, not both")
+    if instr_ids and limit:
+        raise InputError("--limit", "goes with --split, not with --episode")
     if instr_ids:
+        repeated = next((i for k, i in enumerate(instr_ids) if i in instr_ids[:k]), None)
+        if repeated is not None:
+            raise InputError("--episode", f"episode {repeated} is given twice")
         found = {}
         for sp in store.splits:
             for ep in data.episodes(sp):
@@ -230,6 +242,8 @@ def run_reason(
         by_split[sp].append(ep)
     metrics = {}
     for sp, eps in by_split.items():
+        if not has_ground_truth(eps):  # R2R test: the steps are explained, there is no route to score
+            continue
         report = score_trajectories(sp, {e.instr_id: trajs[e.instr_id] for e in eps}, eps, data)
         metrics.update(report.per_episode)
     rep = ReasonReport(steps, metrics)

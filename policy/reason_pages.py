@@ -85,7 +85,7 @@ def write_outputs(out: Path, rep: ReasonReport, chosen_eps, preds, data: DataDir
     atomic_write_bytes(files[0], lines.encode())
     counts = Counter(s.agreement for s in rep.steps)
     summary = {
-        "episodes": len(rep.metrics),
+        "episodes": rep.episodes,
         "steps": len(rep.steps),
         "agreement": rep.agreement_rate(),
         "counts": {k: counts.get(k, 0) for k in AGREEMENTS},

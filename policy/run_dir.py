@@ -83,6 +83,10 @@ def resume_run(
         )
     state = load_training_state(run_dir)
     it = state["iteration"]
+    if it > cfg.iterations:  # the loop would run nothing and report a loss of NaN over "1 iterations"
+        raise InputError(
+            run_dir / LAST, f"has done {it} iterations; resume with iterations >= {it}", field="iterations"
+        )
     if "model" not in state and it != meta.iteration:  # a training state written before it carried the weights
         raise InputError(
             run_dir, f"last.safetensors (iteration {meta.iteration}) and its optimizer state (iteration {it}) disagree"
@@ -146,10 +150,12 @@ def open_run(
     opt: torch.optim.Optimizer,
     resume: bool,
     held: ExitStack,
+    inputs: tuple[str | Path, ...] = (),
 ) -> dict:
     """The loop state a run starts from, with `out` locked until `held` closes: `resume_run` from out/last.* when
-    `resume` and a training state is there, else a fresh run (optionally `init_from`) in a new or unfinished
-    directory; a directory holding a finished run without `resume`, or held by a live run, is refused."""
+    `resume` and a training state is there, else a fresh run (optionally `init_from`) in a new, empty or
+    unfinished run directory; a directory holding a finished run without `resume`, one held by a live run, a
+    non-empty directory that is no run's (no metrics.jsonl) and one overlapping `inputs` are refused."""
     if resume and (out / OPT).exists():
         _lock_run(out, held)
         loop = resume_run(out, cfg, latents, model, opt)
@@ -160,16 +166,24 @@ def open_run(
     _refuse_finished(out, resume)
     if cfg.init_from:
         init_weights(model, cfg, latents)
-    new_run_dir(out, latents, held, resume)
+    new_run_dir(out, latents, held, resume, inputs)
     return {"iteration": 0, "best": -math.inf, "best_iteration": 0, "best_metrics": {}, "loss_sum": 0.0, "loss_n": 0}
 
 
-def new_run_dir(out: Path, latents: LatentStore, held: ExitStack, resume: bool = False) -> None:
+def new_run_dir(
+    out: Path, latents: LatentStore, held: ExitStack, resume: bool = False, inputs: tuple[str | Path, ...] = ()
+) -> None:
     """Create `out` for a fresh run, lock it until `held` closes, and start its metrics log; refuse one inside the
-    store (the store's files must never change) or one that holds a finished run (checked again under the lock)."""
+    store (the store's files must never change), one overlapping `inputs` (a data dir), a non-empty directory
+    that no run made (its config.json or metrics.jsonl would be overwritten), or one that holds a finished run
+    (checked again under the lock)."""
+    from pipeline.vlm.backbone_dir import check_out_dir
+
     o, s = out.resolve(), latents.path.resolve()
     if o == s or s in o.parents:
         raise InputError(out, f"is inside the latent store {latents.path}; choose a run directory outside it")
+    only_lock = out.is_dir() and {p.name for p in out.iterdir()} == {LOCK_FILE}  # killed before its first write
+    check_out_dir(out, LOCK_FILE if only_lock else METRICS_FILE, inputs)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:

@@ -34,7 +34,7 @@ import torch
 from pipeline.common.errors import InputError
 from pipeline.common.jsonio import atomic_write_bytes
 from pipeline.common.memory import HeapTrimmer
-from pipeline.r2r.annotations import Episode
+from pipeline.r2r.annotations import Episode, require_ground_truth
 from pipeline.r2r.datadir import DataDir
 from pipeline.r2r.metrics import METRIC_KEYS
 from pipeline.store.latents import LatentStore
@@ -175,6 +175,9 @@ class TrainSummary:
 def _threads(cfg: TrainConfig) -> None:
     """cfg.threads, else OMP_NUM_THREADS (the usual way to share a node), else every core we may run on. The count
     changes the last bits (ATen splits its reductions by thread), so checkpoints record it (`numerics.record`)."""
+    if cfg.threads > (os.cpu_count() or 1):  # torch crashed (SIGSEGV) on threads=100000; checked here, not in the
+        # config, so that a checkpoint trained on a larger machine still loads on this one
+        raise InputError("--set threads", f"expected at most {os.cpu_count()} (this machine's CPUs), got {cfg.threads}")
     env = os.environ.get("OMP_NUM_THREADS", "")
     n = cfg.threads or (int(env) if env.isdigit() and int(env) > 0 else len(os.sched_getaffinity(0)))
     if torch.get_num_threads() != n:
@@ -229,10 +232,17 @@ def train_policy(
     """Train into run directory `out` (see the module docstring); `resume` continues from out/last.*."""
     _threads(cfg)
     data, latents, out = DataDir(data_dir), LatentStore(store), Path(out)
+    if cfg.policy.n_query != latents.n_query:  # it used to fail inside the first rollout
+        raise InputError(
+            "--set policy.n_query", f"is {cfg.policy.n_query}, but the store {store} holds {latents.n_query} per view"
+        )
     for split in (cfg.train_split, *cfg.eval_splits):
         latents.require_split(split)
+        require_ground_truth(data.episodes(split), data.annotation_path(split), "trained on or scored")
     train_eps = _train_episodes(cfg, data)
     aug_eps = data.episodes_from_file(cfg.aug_path) if cfg.aug_path else []
+    if aug_eps:
+        require_ground_truth(aug_eps, cfg.aug_path, "trained on")
     if cfg.aug_path:
         _check_instructions(latents, aug_eps, cfg.aug_path)
     env = NavEnv(data, latents, blind=cfg.blind)
@@ -240,7 +250,7 @@ def train_policy(
     model = GASAPolicy(cfg.policy, latents.d_model).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     with ExitStack() as held:  # the run directory's lock, released on every exit
-        loop = open_run(out, cfg, latents, model, opt, resume, held)
+        loop = open_run(out, cfg, latents, model, opt, resume, held, inputs=(data_dir,))
         return _train_loop(cfg, out, latents, data, env, model, opt, loop, train_eps, aug_eps, progress)
 
 

@@ -9,6 +9,7 @@ store in the pending state, and a reader must refuse it.
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 from collections.abc import Callable
@@ -155,8 +156,7 @@ def _extract(
         images or str(root / "feats.h5"),
         "--backbone-path",
         str(backbone),
-        "--set",
-        "dtype=fp32",
+        *(() if any(e.startswith("dtype=") for e in extra) else ("--set", "dtype=fp32")),
         *extra,
     ]
     return Case(args, bad, keyword, store, store if pending_ok else None)
@@ -231,7 +231,9 @@ def _(root, bb):
 
 @case("conn_pose_nan")
 def _(root, bb):
-    return _edit_conn(root, lambda rows: rows[3]["pose"].__setitem__(7, float("nan")), "pose.*finite")
+    return _edit_conn(
+        root, lambda rows: rows[3]["pose"].__setitem__(7, float("nan")), "NaN is not a JSON number"
+    )  # strict JSON: refused as it is read
 
 
 @case("conn_unobstructed_wrong_length")
@@ -342,6 +344,14 @@ def _(root, bb):
     return _evaluate(root, data, "R2R_val.json", "not UTF-8")
 
 
+@case("ann_is_a_fifo")  # used to say "unknown split 'val'" while listing val
+def _(root, bb):
+    data = _line(root)
+    (data / "annotations" / "R2R_val.json").unlink()
+    os.mkfifo(data / "annotations" / "R2R_val.json")
+    return _evaluate(root, data, "R2R_val.json", "found a FIFO")
+
+
 # ---------------------------------------------------------------- predictions (navgpt2 evaluate)
 
 
@@ -408,6 +418,88 @@ def _(root, bb):
     return _preds(root, [GT[0], {"instr_id": "7_1", "trajectory": ["a", 3.5]}, GT[2]], "trajectory\\[1\\]")
 
 
+def _raw_preds(root: Path, text: str | bytes, keyword: str) -> Case:
+    p = root / "preds.json"
+    p.write_bytes(text if isinstance(text, bytes) else text.encode())
+    return _evaluate(root, _line(root), "preds.json", keyword, preds=p)
+
+
+@case("pred_nan")  # json.loads takes NaN and Infinity, which are not JSON
+def _(root, bb):
+    return _raw_preds(root, '[{"instr_id": "7_0", "trajectory": [["a", NaN, 0]]}]', "NaN is not a JSON number")
+
+
+@case("pred_repeated_key")  # json.loads keeps the last of two equal keys without a word
+def _(root, bb):
+    return _raw_preds(root, '[{"instr_id": "7_0", "instr_id": "7_1", "trajectory": ["a"]}]', "duplicate key 'instr_id'")
+
+
+@case("pred_nested_too_deep")  # json.loads raises RecursionError, not JSONDecodeError
+def _(root, bb):
+    return _raw_preds(root, "[" * 100_000 + "]" * 100_000, "nested too deeply")
+
+
+@case("pred_integer_too_long")  # json.loads raises ValueError past Python's 4300-digit limit
+def _(root, bb):
+    return _raw_preds(root, '[{"instr_id": 1' + "0" * 5000 + ', "trajectory": []}]', "4300 digits")
+
+
+@case("pred_utf16")
+def _(root, bb):
+    return _raw_preds(root, json.dumps(GT).encode("utf-16"), "not UTF-8")
+
+
+@case("pred_is_a_fifo")  # reading a FIFO blocks forever
+def _(root, bb):
+    fifo = root / "preds.fifo"
+    os.mkfifo(fifo)
+    return _evaluate(root, _line(root), "preds.fifo", "found a FIFO", preds=fifo)
+
+
+@case("pred_is_a_directory")
+def _(root, bb):
+    (root / "preds.d").mkdir()
+    return _evaluate(root, _line(root), "preds.d", "found a directory", preds=root / "preds.d")
+
+
+@case("pred_none_scored_with_allow_partial")  # used to exit 0 with a table of NaN over 0 episodes
+def _(root, bb):
+    c = _preds(root, [], "nothing to score")
+    return c._replace(args=[*c.args, "--allow-partial"])
+
+
+@case("pred_split_without_ground_truth")  # an R2R test split used to score SR 100 for staying at the start
+def _(root, bb):
+    data = _line(root)
+    _dump(
+        data / "annotations" / "R2R_test.json",
+        [{k: v for k, v in EPISODES[0].items() if k != "distance"} | {"path": ["a"]}],
+    )
+    preds = [{"instr_id": f"7_{k}", "trajectory": ["a"]} for k in range(2)]
+    return _evaluate(root, data, "R2R_test.json", "has no ground truth", preds=preds, split="test")
+
+
+@case("pred_one_record_without_route")
+def _(root, bb):
+    data = _line(root)
+    _dump(data / "annotations" / "R2R_val.json", [EPISODES[0], {**EPISODES[1], "path": ["d"]}])
+    return _evaluate(root, data, "R2R_val.json", "path_id 8.*route of >= 2 viewpoints", preds=GT)
+
+
+@case("cli_evaluate_blind_with_predictions")  # --blind used to be ignored without a word
+def _(root, bb):
+    c = _preds(root, GT, "goes with --checkpoint")
+    return c._replace(args=[*c.args, "--blind"], bad="--blind")
+
+
+@case("conn_is_a_fifo")
+def _(root, bb):
+    data = _line(root)
+    _conn(data).unlink()
+    os.mkfifo(_conn(data))
+    return _candidates(root, data, "line_connectivity.json", "found a FIFO")
+
+
 # ---------------------------------------------------------------- CLI options
 
 
@@ -440,6 +532,36 @@ def _(root, bb):
     return _extract(root, bb, "--set workers", ">= 0", extra=("--set", "workers=-1"))
 
 
+@case("cli_workers_past_the_cores")  # a LocalCluster of that many processes would take the machine down
+def _(root, bb):
+    write_feature_world(root)
+    return _extract(root, bb, "--set workers", "at most", extra=("--set", "workers=100000"))
+
+
+@case("cli_device_cuda_without_a_gpu")  # used to end in a traceback from torch
+def _(root, bb):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a CUDA device")
+    write_feature_world(root)
+    return _extract(root, bb, "--set device", "no CUDA device", extra=("--set", "device=cuda"))
+
+
+@case("cli_backbone_path_not_a_backbone")  # used to extract with the shipped tiny backbone, exit 0
+def _(root, bb):
+    write_feature_world(root)
+    c = _extract(root, bb, "nothere", "not a backbone directory")
+    i = c.args.index("--backbone-path")
+    return c._replace(args=[*c.args[: i + 1], str(root / "nothere"), *c.args[i + 2 :]])
+
+
+@case("cli_extract_set_split_beside_the_option")  # --split used to win over --set split without a word
+def _(root, bb):
+    write_feature_world(root)
+    return _extract(root, bb, "--set split", "is the option --split", extra=("--set", "split=val"))
+
+
 @case("cli_dtype_unknown")
 def _(root, bb):
     write_feature_world(root)
@@ -452,10 +574,66 @@ def _(root, bb):
     return Case(["pretrain-tiny", "--out", str(out), "--align-weight", "-1"], "--align-weight", ">= 0", out)
 
 
+@case("cli_pretrain_seed_negative")  # used to end in a traceback from numpy
+def _(root, bb):
+    out = root / "out" / "tiny"
+    return Case(["pretrain-tiny", "--out", str(out), "--seed", "-1"], "--seed", ">= 0", out)
+
+
+@case("cli_pretrain_world_seed_negative")
+def _(root, bb):
+    out = root / "out" / "tiny"
+    return Case(["pretrain-tiny", "--out", str(out), "--world-seed", "-2"], "--world-seed", ">= 0", out)
+
+
 @case("cli_world_size_unknown")
 def _(root, bb):
     out = root / "out" / "world"
     return Case(["demo-world", "--out", str(out), "--size", "huge"], "--size", "default, tiny, large", out)
+
+
+@case("cli_world_seed_negative")  # used to end in a traceback from numpy
+def _(root, bb):
+    out = root / "out" / "world"
+    return Case(["demo-world", "--out", str(out), "--size", "tiny", "--seed", "-1"], "--seed", ">= 0", out)
+
+
+@case("cli_world_preview_is_a_file")  # used to fail after the world was written
+def _(root, bb):
+    out = root / "out" / "world"
+    (root / "notes.txt").write_text("mine")
+    args = ["demo-world", "--out", str(out), "--size", "tiny", "--preview", str(root / "notes.txt")]
+    return Case(args, "notes.txt", "not a directory", out)
+
+
+@case("cli_world_preview_foreign_dir")  # its PNGs used to be written among the user's files
+def _(root, bb):
+    out = root / "out" / "world"
+    (root / "shots").mkdir()
+    (root / "shots" / "holiday.jpg").write_bytes(b"jpeg")
+    args = ["demo-world", "--out", str(out), "--size", "tiny", "--preview", str(root / "shots")]
+    return Case(args, "shots", "not previews", out)
+
+
+def _demo(root: Path, option: str, value: str, keyword: str) -> Case:
+    out = root / "out" / "demo"
+    args = ["demo", "--world", str(out / "world"), "--run", str(out / "run"), "--size", "tiny", option, value]
+    return Case(args, option, keyword, out)
+
+
+@case("cli_demo_seed_negative")  # used to end in a traceback from numpy
+def _(root, bb):
+    return _demo(root, "--seed", "-1", ">= 0")
+
+
+@case("cli_demo_workers_negative")  # used to be refused only after the world was written
+def _(root, bb):
+    return _demo(root, "--workers", "-1", ">= 0")
+
+
+@case("cli_demo_iterations_zero")
+def _(root, bb):
+    return _demo(root, "--iterations", "0", "positive int")
 
 
 @case("cli_demo_size_unknown")

@@ -391,6 +391,26 @@ def _(root, request):
 # ---------------------------------------------------------------- train-policy: run directories
 
 
+@case("train_out_foreign_dir")  # used to write config.json and metrics.jsonl among the user's files
+def _(root, request):
+    (root / "mine").mkdir()
+    (root / "mine" / "config.json").write_text("{}")
+    c = _train(root, "mine", "non-empty directory without metrics.jsonl", out=root / "mine")
+    return c._replace(output=root / "mine" / "metrics.jsonl")
+
+
+@case("train_out_is_data_dir")
+def _(root, request):
+    return _train(root, "data", "overlaps the input", out=root / "data")._replace(
+        output=root / "data" / "metrics.jsonl"
+    )
+
+
+@case("train_out_holds_data_dir")
+def _(root, request):
+    return _train(root, "case", "overlaps the input", out=root)._replace(output=root / "metrics.jsonl")
+
+
 @case("train_out_inside_store")
 def _(root, request):
     return _train(root, "store/run", "inside the latent store", out=root / "store" / "run")
@@ -422,6 +442,13 @@ def _(root, request):
     shutil.copytree(root / "again" / "run", root / "run")
     shutil.rmtree(root / "again")
     return c._replace(output=root / "run" / "nothing-written")
+
+
+@case("resume_with_fewer_iterations")  # the run has done 2
+def _(root, request):
+    c = _resume(root, "iterations", "has done 2 iterations")
+    i = c.args.index("--iterations")
+    return c._replace(args=[*c.args[: i + 1], "1", *c.args[i + 2 :]])
 
 
 @case("resume_with_other_config")
@@ -582,6 +609,96 @@ def _(root, request):
     return _eval(root, "store", "no latents for split 'nosuch'", split="nosuch")
 
 
+@case("eval_checkpoint_is_a_fifo")  # reading a FIFO blocks forever
+def _(root, request):
+    c = _eval(root, "ckpt.fifo", "found a FIFO", checkpoint="ckpt.fifo")
+    os.mkfifo(root / "run" / "ckpt.fifo")
+    return c
+
+
+@case("eval_checkpoint_is_a_directory")
+def _(root, request):
+    c = _eval(root, "ckpt.d", "found a directory", checkpoint="ckpt.d")
+    (root / "run" / "ckpt.d").mkdir()
+    return c
+
+
+@case("eval_checkpoint_with_allow_partial")  # used to be ignored without a word
+def _(root, request):
+    c = _eval(root, "--allow-partial", "goes with --predictions")
+    return c._replace(args=[*c.args, "--allow-partial"])
+
+
+def _write_test_split(root: Path) -> None:
+    """data/annotations/R2R_test.json in the R2R test format: the val_unseen records cut to their start viewpoint."""
+    recs = json.loads((root / "data" / "annotations" / "R2R_val_unseen.json").read_text())
+    test = [{k: v for k, v in r.items() if k != "distance"} | {"path": r["path"][:1]} for r in recs]
+    (root / "data" / "annotations" / "R2R_test.json").write_text(json.dumps(test))
+
+
+@case("eval_checkpoint_output_on_a_split_without_ground_truth")  # metrics of a test split would be made up
+def _(root, request):
+    c = _eval(root, "metrics.json", "split 'test' has no ground truth", split="test")
+    _write_test_split(root)
+    return c
+
+
+@case("train_on_a_split_without_ground_truth")  # the expert of a test episode would be told to stop at once
+def _(root, request):
+    c = _train(root, "R2R_test.json", "has no ground truth.*cannot be trained on or scored", store="tstore")
+    _write_test_split(root)
+    write_random_store(root / "tstore", root / "data", [*SPLITS, "test"], d_model=16)
+    return c._replace(args=[*c.args, "--set", "eval_splits=val_seen,test", "--set", "best_split=val_seen"])
+
+
+@case("train_seed_past_int64")  # used to crash inside torch.manual_seed with a traceback
+def _(root, request):
+    return _train(root, "seed", r"int <= 2\*\*63 - 1", "--seed", str(2**64))
+
+
+@case("train_eval_split_repeated")  # it used to be evaluated twice, its metrics logged under one key
+def _(root, request):
+    return _train(
+        root,
+        "eval_splits",
+        "'val_seen' is given twice",
+        "--set",
+        "eval_splits=val_seen,val_seen",
+        "--set",
+        "best_split=val_seen",
+    )
+
+
+@case("train_best_metric_unknown")  # it used to be accepted, and the run to fail at its first evaluation
+def _(root, request):
+    return _train(root, "best_metric", r"higher is better\), got 'FOO'", "--set", "best_metric=FOO")
+
+
+@case("train_threads_past_the_cpus")  # torch used to crash with SIGSEGV
+def _(root, request):
+    return _train(root, "--set threads", "at most", "--set", "threads=100000")
+
+
+@case("train_step_table_too_small")  # it used to end in an IndexError inside the first rollout
+def _(root, request):
+    return _train(root, "policy.step_table", "must exceed max_steps=15", "--set", "policy.step_table=2")
+
+
+@case("train_n_query_other_than_the_store")  # it used to end in a ValueError inside the first rollout
+def _(root, request):
+    return _train(root, "--set policy.n_query", "holds 32 per view", "--set", "policy.n_query=7")
+
+
+@case("train_set_a_field_that_has_an_option")  # --iterations used to win over --set without a word
+def _(root, request):
+    return _train(root, "--set iterations", "is the option --iterations", "--set", "iterations=3", "--iterations", "2")
+
+
+@case("train_set_given_twice")  # the last value used to win without a word
+def _(root, request):
+    return _train(root, "--set lr", "given twice", "--set", "lr=0.1", "--set", "lr=0.2")
+
+
 # ---------------------------------------------------------------- reason
 
 
@@ -608,6 +725,28 @@ def _(root, request):
 def _reason_to(root: Path, out: Path, bad: str, keyword: str) -> Case:
     c = CASES.cases["reason_unknown_episode"](root, None)
     return c._replace(args=[*c.args[:-1], str(out)], bad=bad, keyword=keyword, output=root / "nothing-written")
+
+
+def _reason_with(root: Path, bad: str, keyword: str, *extra: str, episode: str = "val_unseen0_0") -> Case:
+    c = CASES.cases["reason_unknown_episode"](root, None)
+    return c._replace(args=[c.args[0], "--episode", episode, *c.args[3:], *extra], bad=bad, keyword=keyword)
+
+
+@case("reason_episode_repeated")  # used to explain the episode twice and write its page over itself
+def _(root, request):
+    return _reason_with(root, "--episode", "val_unseen0_0 is given twice", "--episode", "val_unseen0_0")
+
+
+@case("reason_episode_and_split")  # --split used to be ignored without a word
+def _(root, request):
+    return _reason_with(root, "--episode/--split", "not both", "--split", "val_unseen")
+
+
+@case("reason_limit_negative")
+def _(root, request):
+    c = CASES.cases["reason_unknown_episode"](root, None)
+    args = [c.args[0], "--split", "val_unseen", "--limit", "-1", *c.args[3:]]
+    return c._replace(args=args, bad="--limit", keyword=">= 0, got -1")
 
 
 @case("reason_out_foreign_dir")

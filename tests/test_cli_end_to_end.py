@@ -41,7 +41,7 @@ def pipeline_run(tmp_path_factory, tiny_backbone) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("e2e")
     world, store, run = root / "world", root / "latents.zarr", root / "run"
     _ok("demo-world", "--out", str(world), "--size", "tiny")
-    for split in ("val_unseen", "val_seen", "train"):
+    for split in ("val_unseen", "val_seen", "train", "test"):
         _ok(
             "extract",
             "--split",
@@ -139,3 +139,39 @@ def test_reason_explains_every_step_and_writes_the_page(pipeline_run, tmp_path):
     assert page.count("data:image/png;base64") == 1 + sum(len(s["candidates"]) for s in steps)
     assert (tmp_path / f"{iid}_map.png").stat().st_size > 1000
     assert "agreement" in out
+
+
+def _checkpoint_args(run: dict[str, Path], split: str) -> list[str]:
+    store, world = str(run["store"]), str(run["world"])
+    return [
+        "--checkpoint",
+        str(run["run"] / "best.safetensors"),
+        "--store",
+        store,
+        "--data-dir",
+        world,
+        "--split",
+        split,
+    ]
+
+
+def test_evaluate_checkpoint_on_the_test_split_writes_predictions_and_no_metrics(pipeline_run):
+    """R2R test has only start viewpoints: leaderboard predictions, never a score (it used to print SR 100 when
+    stopping at once)."""
+    run = pipeline_run["run"]
+    out = _ok("evaluate", *_checkpoint_args(pipeline_run, "test"))
+    assert "no ground truth" in out and "SPL" not in out
+    preds = json.loads((run / "test_predictions.json").read_text())
+    episodes = json.loads((pipeline_run["world"] / "annotations" / "R2R_test.json").read_text())
+    assert len(preds) == sum(len(e["instructions"]) for e in episodes)
+    assert not (run / "test_metrics.json").exists()
+    r = CliRunner().invoke(app, ["evaluate", *_checkpoint_args(pipeline_run, "test"), "--output", str(run / "t.json")])
+    assert r.exit_code == 2 and "has no ground truth" in r.stderr and not (run / "t.json").exists()
+
+
+def test_reason_on_the_test_split_explains_without_scoring(pipeline_run, tmp_path):
+    args = _checkpoint_args(pipeline_run, "test") + ["--limit", "1", "--backbone-path", str(pipeline_run["backbone"])]
+    out = _ok("reason", *args, "--set", "num_beams=1", "--set", "max_new_tokens=4", "--out", str(tmp_path))
+    steps = [json.loads(x) for x in (tmp_path / "reasoning.jsonl").read_text().splitlines()]
+    assert steps and "\n1 episodes, " in out
+    assert "SPL" not in out and "has no ground truth" not in out

@@ -182,6 +182,8 @@ def parse_sets(cls: type, items: Sequence[str]) -> dict[str, Any]:
             elif dataclasses.is_dataclass(hint):
                 raise InputError(f"--set {key}", f"is a group of fields; set one of them, e.g. {key}.<field>=...")
             else:
+                if part in node:  # a second value for one field is a typo more often than an override
+                    raise InputError(f"--set {key}", "is given twice; give each field once")
                 node[part] = _parse_value(hint, text.strip(), f"--set {key}")
     return out
 
@@ -255,4 +257,8 @@ def _default(f: dataclasses.Field) -> str:
 def from_cli(cls: type[C], sets: Sequence[str] | None, preset: str | None = None, prefix: str = "", **flags) -> C:
     """`load` for a command: `--set` strings, and the named options given (None = not given)."""
     flags = {k: v for k, v in flags.items() if v is not None}
-    return load(cls, preset, parse_sets(cls, sets or []), prefix=prefix, flags=flags)
+    overrides = parse_sets(cls, sets or [])
+    for key in overrides:
+        if key in flags:  # the option would win without a word
+            raise InputError(f"--set {key}", f"is the option --{key.replace('_', '-')}; give it there, once")
+    return load(cls, preset, overrides, prefix=prefix, flags=flags)

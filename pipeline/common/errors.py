@@ -34,11 +34,17 @@ class InputError(Exception):
         super().__init__(": ".join(parts) + ": " + " ".join(what.split()))
 
 
+INT_MAX = 2**63 - 1  # torch and numpy take counts and seeds as int64: a larger one overflows deep inside them
+
+
 def check_int(value: Any, where: str | Path, field: str, minimum: int) -> None:
-    """Raise the one-line InputError for config `field` of `where` unless `value` is an int >= `minimum`."""
+    """Raise the one-line InputError for config `field` of `where` unless `value` is an int in [`minimum`,
+    `INT_MAX`]."""
     if not isinstance(value, int) or isinstance(value, bool) or value < minimum:
         expected = "a positive int" if minimum == 1 else f"an int >= {minimum}"
         raise InputError(where, f"expected {expected}, got {value!r}", field=field)
+    if value > INT_MAX:
+        raise InputError(where, f"expected an int <= 2**63 - 1, got {value}", field=field)
 
 
 def check_bool(value: Any, where: str | Path, field: str) -> None:

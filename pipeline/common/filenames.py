@@ -23,3 +23,13 @@ def safe_stem(name: str) -> str:
     if clean.startswith("."):
         clean = "_" + clean[1:]
     return f"{clean}-{hashlib.sha256(name.encode('utf-8', 'surrogatepass')).hexdigest()[:10]}"
+
+
+def check_plain_name(name: str, option: str, example: str) -> str:
+    """Refuse (InputError naming `option`) a name that an input path is built from (a split, a scan id) unless it
+    is a plain file-name part: not empty, no '/', not starting with '.' (no `--split ../x` leaving the folder)."""
+    from pipeline.common.errors import InputError
+
+    if not name or "/" in name or "\0" in name or name.startswith("."):
+        raise InputError(option, f"expected a name such as {example}, got {name!r}")
+    return name

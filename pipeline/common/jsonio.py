@@ -13,25 +13,57 @@ from typing import Any
 from pipeline.common.errors import InputError
 
 
-def read_json(path: str | Path) -> Any:
-    """Parse a JSON file; a missing file, non-UTF-8 bytes or invalid JSON is an InputError naming the file."""
+def check_input_file(path: str | Path, expected: str = "a regular file") -> Path:
+    """Refuse (InputError, one line) an input that is missing or not a regular file after following symlinks: a
+    FIFO would block the read forever and a device such as /dev/zero never ends."""
     path = Path(path)
     try:
-        raw = path.read_bytes()
+        st = os.stat(path)
     except FileNotFoundError:
         raise InputError(path, "file not found") from None
-    except IsADirectoryError:
-        raise InputError(path, "expected a JSON file, found a directory") from None
+    except OSError as e:
+        raise InputError(path, f"cannot read file ({e.strerror})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise InputError(path, f"expected {expected}, found a directory")
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(path, f"expected {expected}, found a FIFO, socket or device")
+    return path
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    obj = dict(pairs)
+    if len(obj) != len(pairs):
+        seen: set[str] = set()
+        dup = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise ValueError(f"duplicate key {dup!r} in one object")
+    return obj
+
+
+def read_json(path: str | Path) -> Any:
+    """Parse a strict JSON file into Python values, or raise one InputError naming the file: missing, not a regular
+    file, not UTF-8 (a UTF-8 byte-order mark is allowed), invalid JSON, NaN or Infinity, a key repeated in one
+    object (Python would keep the last silently), nesting too deep or an integer too long to parse."""
+    path = check_input_file(path, "a JSON file")
+    try:
+        raw = path.read_bytes()
     except OSError as e:
         raise InputError(path, f"cannot read file ({e.strerror})") from None
     try:
-        text = raw.decode("utf-8")
+        text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
         raise InputError(path, f"not UTF-8 text (byte {e.start})") from None
     try:
-        return json.loads(text)
+        return json.loads(text, parse_constant=_no_constant, object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as e:
         raise InputError(path, f"invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+    except RecursionError:
+        raise InputError(path, "invalid JSON: nested too deeply to parse") from None
+    except ValueError as e:  # NaN/Infinity, a repeated key, an integer over Python's digit limit
+        raise InputError(path, f"invalid JSON: {e}") from None
 
 
 def check_output_file(

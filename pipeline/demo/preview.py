@@ -94,8 +94,7 @@ def write_previews(data_dir: str | Path, out: str | Path, n_houses: int = 3) -> 
         if ep:
             fig.suptitle(_wrap(ep["instructions"][0]), fontsize=9)
         path = out / f"{scan}_plan.png"
-        fig.savefig(path, dpi=130, bbox_inches="tight")
-        plt.close(fig)
+        _save(fig, path, dpi=130)
         written.append(path)
         vps = ep["path"][:3] if ep else [conn[0]["image_id"]]
         fig, axes = plt.subplots(3 * len(vps), 12, figsize=(18, 1.2 * 3 * len(vps)))
@@ -111,7 +110,20 @@ def write_previews(data_dir: str | Path, out: str | Path, n_houses: int = 3) -> 
         if ep:
             fig.suptitle(_wrap(ep["instructions"][0], 160), fontsize=8)
         path = out / f"{scan}_views.png"
-        fig.savefig(path, dpi=80, bbox_inches="tight")
-        plt.close(fig)
+        _save(fig, path, dpi=80)
         written.append(path)
     return written
+
+
+def _save(fig, path: Path, dpi: int) -> None:
+    """PNG written atomically, to a regular file only (`atomic_write_bytes`)."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    from pipeline.common.jsonio import atomic_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())

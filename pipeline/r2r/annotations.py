@@ -113,3 +113,23 @@ def read_episodes(
                 )
             )
     return episodes
+
+
+def has_ground_truth(episodes: list[Episode]) -> bool:
+    """Whether the episodes carry reference routes: the R2R test format holds only the start viewpoint."""
+    return bool(episodes) and all(len(ep.path) >= 2 for ep in episodes)
+
+
+def require_ground_truth(episodes: list[Episode], path: str | Path, use: str = "scored") -> None:
+    """Refuse (one InputError) episodes that cannot be `use`d because a reference route is missing: a split in the
+    R2R test format (every `path` is the start viewpoint alone), or one record whose `path` is a single viewpoint."""
+    bare = [ep for ep in episodes if len(ep.path) < 2]
+    if bare and len(bare) == len(episodes):
+        raise InputError(
+            path,
+            f"has no ground truth (every 'path' is only the start viewpoint, the R2R test format); it cannot be {use}",
+        )
+    if bare:
+        raise InputError(
+            path, f"expected a route of >= 2 viewpoints to be {use}", record=f"path_id {bare[0].path_id}", field="path"
+        )

@@ -9,6 +9,7 @@ from functools import cache
 from pathlib import Path
 
 from pipeline.common.errors import InputError
+from pipeline.common.filenames import check_plain_name
 from pipeline.r2r.annotations import Episode, read_episodes
 from pipeline.r2r.connectivity import read_connectivity
 from pipeline.r2r.graph import NavGraph, build_graph
@@ -27,7 +28,7 @@ class DataDir:
         self._episodes: dict[str, list[Episode]] = {}
 
     def connectivity_path(self, scan: str) -> Path:
-        return self.connectivity_dir / f"{scan}_connectivity.json"
+        return self.connectivity_dir / f"{check_plain_name(scan, '--scan', '17DRP5sb8fy')}_connectivity.json"
 
     @cache  # noqa: B019 - one DataDir per command; caching the listing is the point
     def scans(self) -> tuple[str, ...]:
@@ -52,12 +53,17 @@ class DataDir:
         )
 
     def has_scan(self, scan: str) -> bool:
-        return scan in self._graphs or self.connectivity_path(scan).is_file()
+        if scan in self._graphs:
+            return True
+        try:
+            return self.connectivity_path(scan).exists()  # a FIFO is refused when read
+        except InputError:  # not a plain name ('../x'): no file of this data dir
+            return False
 
     def graph(self, scan: str) -> NavGraph:
         if scan not in self._graphs:
             path = self.connectivity_path(scan)
-            if not path.is_file():
+            if not path.exists():
                 raise InputError(path, f"no connectivity file for scan {scan}")
             self._graphs[scan] = build_graph(read_connectivity(path, scan))
         return self._graphs[scan]
@@ -66,7 +72,7 @@ class DataDir:
         return self.graph(scan) if self.has_scan(scan) else None
 
     def annotation_path(self, split: str) -> Path:
-        return self.annotations_dir / f"R2R_{split}.json"
+        return self.annotations_dir / f"R2R_{check_plain_name(split, '--split', 'val_unseen')}.json"
 
     def splits(self) -> tuple[str, ...]:
         return tuple(sorted(p.stem.removeprefix("R2R_") for p in self.annotations_dir.glob("R2R_*.json")))
@@ -75,7 +81,7 @@ class DataDir:
         """All episodes of a split (one per instruction), validated against the graphs."""
         if split not in self._episodes:
             path = self.annotation_path(split)
-            if not path.is_file():
+            if not path.exists():  # a FIFO or a directory is refused by the reader, by name
                 have = ", ".join(self.splits()) or "none"
                 raise InputError(path, f"unknown split {split!r} (available: {have})")
             self._episodes[split] = read_episodes(path, self.graph_or_none)

@@ -6,7 +6,8 @@ import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-from pipeline.r2r.annotations import Episode
+from pipeline.common.errors import InputError
+from pipeline.r2r.annotations import Episode, require_ground_truth
 from pipeline.r2r.datadir import DataDir
 from pipeline.r2r.metrics import METRIC_KEYS, aggregate, episode_metrics
 
@@ -35,7 +36,9 @@ def score_trajectories(
     data: DataDir,
     missing: Sequence[str] = (),
 ) -> Report:
-    """Metrics of every episode that has a trajectory, on full-graph geodesic distances of its scan."""
+    """Metrics of every episode that has a trajectory, on full-graph geodesic distances of its scan; episodes
+    without a reference route (`require_ground_truth`) are refused."""
+    require_ground_truth([ep for ep in episodes if ep.instr_id in trajectories], data.annotation_path(split))
     per_episode: dict[str, dict[str, float]] = {}
     for ep in episodes:
         if ep.instr_id not in trajectories:
@@ -64,7 +67,10 @@ def evaluate_predictions_job(predictions, data_dir, split: str, output=None, all
     if output is not None:
         check_output_file(output, [predictions], [data.connectivity_dir, data.annotations_dir])
     episodes = data.episodes(split)
+    require_ground_truth(episodes, data.annotation_path(split))
     trajs, missing = read_predictions(predictions, episodes, data.graph, allow_partial=allow_partial)
+    if not trajs:
+        raise InputError(predictions, f"no prediction for any episode of split {split!r}; nothing to score")
     report = score_trajectories(split, trajs, episodes, data, missing)
     if output is not None:
         atomic_write_json(output, report.to_json())

@@ -22,6 +22,7 @@ import dataclasses
 import errno
 import json
 import logging
+import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -189,12 +190,28 @@ def _finalize(
     return manifest
 
 
+def check_compute(cfg: ExtractConfig) -> None:
+    """Refuse a device this machine lacks, and more local workers than its cores (or GPUs): a LocalCluster of
+    100,000 processes would take the machine down rather than fail."""
+    import torch
+
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise InputError("--set device", "is cuda, but torch sees no CUDA device here (a CPU build, or no GPU)")
+    if cfg.scheduler is None:
+        have, unit = (
+            (torch.cuda.device_count(), "GPUs") if cfg.device == "cuda" else (len(os.sched_getaffinity(0)), "cores")
+        )
+        if cfg.workers > have:
+            raise InputError("--set workers", f"expected at most {have} (this machine's {unit}), got {cfg.workers}")
+
+
 def run_extract(cfg: ExtractConfig) -> ExtractSummary:
     """Extract `cfg.split` into `cfg.store` (created if absent) under the store's writer lock; a full disk is one
     InputError, after which the store is pending and the same command resumes it."""
     from pipeline.vlm.presets import resolve_backbone
 
     t_start = time.perf_counter()
+    check_compute(cfg)
     data = DataDir(cfg.data_dir)
     data.episodes(cfg.split)  # validate the split before touching the store
     backbone_dir = resolve_backbone(cfg.backbone, cfg.backbone_path)

@@ -16,6 +16,7 @@ from typing import NamedTuple, Protocol
 import numpy as np
 
 from pipeline.common.errors import InputError
+from pipeline.common.jsonio import check_input_file
 from pipeline.r2r.candidates import N_VIEWS, view_heading_elevation
 
 
@@ -155,8 +156,9 @@ class HDF5FeatureSource:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        if not self.path.is_file():
+        if not self.path.exists():
             raise InputError(self.path, "HDF5 feature file not found")
+        check_input_file(self.path, "an HDF5 feature file")
         self._file = None  # opened lazily, per process (dask workers receive a pickled source)
 
     def __getstate__(self) -> dict:
@@ -196,6 +198,8 @@ class LMDBFeatureSource:
         self.path = Path(path)
         if not self.path.exists():
             raise InputError(self.path, "LMDB feature database not found")
+        if not self.path.is_dir():
+            check_input_file(self.path, "an LMDB feature database (a directory or its data file)")
         self._env = None
 
     def __getstate__(self) -> dict:

@@ -118,6 +118,7 @@ class LatentStore:
         except KeyError as e:
             raise InputError(self.path, f"store is missing array {e}") from None
         self.d_model = int(self._views.shape[2])
+        self.n_query = int(self._views.shape[1])  # latent tokens per view
         self.view_row = {(str(s), str(v), int(i)): r for r, (s, v, i) in enumerate(zip(scans, vps, ixs, strict=True))}
         self.instr_row = {str(x): r for r, x in enumerate(ids)}
         self.text_hashes = [str(h) for h in self.group[TEXT_HASH][:]] if TEXT_HASH in self.group else None

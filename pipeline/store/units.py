@@ -259,7 +259,13 @@ def run_units(units, ctx: WorkerContext, *, workers: int, scheduler: str | None,
             else LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
         )
         try:
-            with Client(scheduler or cluster) as client:
+            try:
+                client = Client(scheduler or cluster)
+            except OSError as e:  # an address that answers nothing: name the option, not "output"
+                if not scheduler:
+                    raise
+                raise InputError("--set scheduler", f"cannot reach a dask scheduler at {scheduler} ({e})") from None
+            with client:
                 futures = client.map(_dask_unit, units, ctx=ctx, pure=False)
                 for f in as_completed(futures):
                     tick(f.result())

@@ -73,6 +73,12 @@ class PretrainConfig:
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "eval_views"):
             check_int(getattr(self, name), "pretrain config", name, 1)
+        for name in ("text_batch_size", "warmup_steps", "seed", "world_seed", "max_views"):
+            check_int(getattr(self, name), "pretrain config", name, 0)
+        if self.world_size not in ("default", "tiny"):
+            raise InputError(
+                "pretrain config", f"expected default or tiny, got {self.world_size!r}", field="world_size"
+            )
         for name in ("lr", "align_temperature"):
             check_number(getattr(self, name), "pretrain config", name, "a positive number", low_open=True)
         check_number(self.align_weight, "pretrain config", "align_weight", "a number >= 0")

@@ -67,7 +67,9 @@ def resolve_backbone(name: str, backbone_path: str | Path | None = None) -> Path
         return Path(name)
     preset = get_preset(name)
     if preset.shipped is not None:
-        if backbone_path is not None and is_backbone_dir(backbone_path):
+        if backbone_path is not None:  # given but unusable: never fall back to the shipped weights in silence
+            if not is_backbone_dir(backbone_path):
+                raise InputError(backbone_path, "--backbone-path is not a backbone directory (no config.json)")
             return Path(backbone_path)
         out = REPO_ROOT / preset.shipped
         if not (out / "config.json").is_file():

@@ -15,7 +15,7 @@ from pipeline.store.synthetic import write_random_store
 from policy.config import PolicyConfig, TrainConfig
 from policy.train import train_policy
 
-# sha256 (16 hex) of the weights below, seen on: AMD EPYC with AVX-512 + AVX512-BF16
+# sha256 (16 hex) of the weights below, seen on: AMD EPYC with AVX-512 + AVX512-BF16; AMD EPYC with AVX2 only
 GOLDEN = "1b7209100e11c71e"
 
 

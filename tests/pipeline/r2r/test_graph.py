@@ -61,6 +61,9 @@ def test_bad_connectivity_names_record_and_field(tmp_path, mutate, field):
 def test_nan_pose_and_invalid_json(tmp_path):
     path = write_scan(tmp_path, "s", {"p": (0, 0, 0)}, [])
     path.write_text(path.read_text().replace("1.5", "NaN").replace('"pose": [1,', '"pose": [NaN,'))
+    with pytest.raises(InputError, match="NaN is not a JSON number"):  # strict JSON, refused by the reader
+        read_connectivity(path)
+    path.write_text(path.read_text().replace("NaN", "1e999"))  # valid JSON that parses to inf
     with pytest.raises(InputError, match="finite"):
         read_connectivity(path)
     path.write_text("[{")
