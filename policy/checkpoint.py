@@ -33,7 +33,7 @@ from pipeline.common.errors import InputError
 from pipeline.common.jsonio import atomic_write_bytes, check_input_file
 from pipeline.store.latents import LatentStore
 from policy.config import TrainConfig, saved_train_config
-from policy.model import GASAPolicy
+from policy.variants import Policy, build_policy
 
 FORMAT = "navgpt2-policy/1"
 LAST, BEST, OPT, CONFIG = "last.safetensors", "best.safetensors", "last.opt.pt", "config.json"
@@ -62,14 +62,14 @@ def _metadata(cfg: TrainConfig, store: LatentStore, iteration: int) -> dict[str,
     return {"navgpt2": json.dumps(meta, sort_keys=True)}
 
 
-def save_weights(path: Path, model: GASAPolicy, cfg: TrainConfig, store: LatentStore, iteration: int) -> None:
+def save_weights(path: Path, model: Policy, cfg: TrainConfig, store: LatentStore, iteration: int) -> None:
     tensors = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
     atomic_write_bytes(path, st_save(tensors, metadata=_metadata(cfg, store, iteration)))
 
 
 def save_checkpoint(
     run_dir: Path,
-    model: GASAPolicy,
+    model: Policy,
     opt: torch.optim.Optimizer,
     cfg: TrainConfig,
     store: LatentStore,
@@ -150,11 +150,11 @@ def check_store(path: str | Path, meta: CheckpointMeta, store: LatentStore) -> N
         )
 
 
-def load_policy(path: str | Path, store: LatentStore) -> tuple[GASAPolicy, CheckpointMeta]:
+def load_policy(path: str | Path, store: LatentStore) -> tuple[Policy, CheckpointMeta]:
     """The policy of a checkpoint, checked against `store`, in eval mode."""
     tensors, meta = read_weights(path)
     check_store(path, meta, store)
-    model = GASAPolicy(meta.train.policy, meta.d_model)
+    model = build_policy(meta.train.policy, meta.d_model)
     model.load_state_dict(tensors)
     return model.eval(), meta
 

@@ -24,12 +24,16 @@ LR_SCHEDULES = ("constant", "cosine")
 DAGGER_FEEDBACKS = ("sample", "expl_sample")
 ABLATIONS = ("full", "no-policy")
 ATTENTION_KERNELS = ("math", "sdpa")
+VARIANTS = ("navgpt2", "official")
 WHERE = "train config"  # what an InputError names; `pipeline.common.config.load` names the file or --set
 POLICY = "policy config"
 
 
 @dataclass(frozen=True)
 class PolicyConfig:
+    # "navgpt2" (`policy.model`, our documented deviations) | "official" (`policy.official_model`: the official
+    # NavGPT-2 network's function and checkpoint key names; ablation "full", match_bins 0, attention "math")
+    variant: str = "navgpt2"
     hidden: int = 768  # policy width H (BERT-base, as DUET / NavGPT-2)
     heads: int = 12  # attention heads; must divide hidden
     pano_layers: int = 2  # pre-LN transformer layers over the current candidates (num_pano_layers)
@@ -55,7 +59,7 @@ class PolicyConfig:
             raise InputError(POLICY, f"hidden={self.hidden} is not a multiple of heads={self.heads}", field="heads")
         for name in ("dropout", "feat_dropout"):
             check_number(getattr(self, name), POLICY, name, "a probability in [0, 1)", 0.0, 1.0, high_open=True)
-        for name, allowed in (("ablation", ABLATIONS), ("attention", ATTENTION_KERNELS)):
+        for name, allowed in (("variant", VARIANTS), ("ablation", ABLATIONS), ("attention", ATTENTION_KERNELS)):
             if getattr(self, name) not in allowed:
                 raise InputError(
                     POLICY, f"expected one of {', '.join(allowed)}, got {getattr(self, name)!r}", field=name
@@ -71,6 +75,14 @@ class PolicyConfig:
                 POLICY,
                 "dynamic_fusion=true needs ablation 'full' (the local branch cross-attends)",
                 field="dynamic_fusion",
+            )
+
+        if self.variant == "official" and (self.ablation, self.match_bins, self.attention) != ("full", 0, "math"):
+            raise InputError(
+                POLICY,
+                "variant 'official' needs ablation 'full', match_bins 0 and attention 'math', got "
+                f"{self.ablation!r}, {self.match_bins}, {self.attention!r}",
+                field="variant",
             )
 
     @property

@@ -16,7 +16,8 @@ Three calls per episode/step, so that nothing unchanging is recomputed:
 
 Deliberate deviations: the token-type embedding NavGPT-2 adds before the panorama LayerNorm is a constant
 vector, redundant with the location LayerNorm's bias, so it is left out; graph nodes take 14-d position
-features (see `policy.batch.location_features`) where DUET takes 7-d.
+features (see `policy.batch.location_features`) where DUET takes 7-d. `PolicyConfig.variant = "official"`
+builds `policy.official_model.OfficialGASAPolicy` instead: the official network, deviations undone.
 """
 
 from __future__ import annotations

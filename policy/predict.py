@@ -20,14 +20,14 @@ from pipeline.r2r.scoring import Report, format_table, score_trajectories
 from pipeline.store.latents import LatentStore
 from policy.checkpoint import CheckpointMeta, load_policy
 from policy.env import NavEnv
-from policy.model import GASAPolicy
 from policy.rollout import MAX_STEPS, rollout
+from policy.variants import Policy
 from policy.view_cache import ViewEmbeddingCache
 
 
 @torch.no_grad()
 def predict(
-    model: GASAPolicy,
+    model: Policy,
     env: NavEnv,
     episodes: list[Episode],
     *,
@@ -66,7 +66,7 @@ def score_predictions(split: str, predictions: list[dict], episodes: list[Episod
 
 
 class OpenedCheckpoint(NamedTuple):
-    model: GASAPolicy  # in eval mode
+    model: Policy  # in eval mode
     meta: CheckpointMeta
     data: DataDir
     episodes: list[Episode]

@@ -17,7 +17,7 @@ from pipeline.store.latents import N_QUERY
 from policy.batch import LOC_DIM, GraphBatch, LocalBatch, PanoramaBatch
 from policy.env import NavEnv
 from policy.features import CAND_BUCKET, NODE_BUCKET, autocast_context, instruction_batch, node_embeddings, round_up
-from policy.model import GASAPolicy
+from policy.variants import Policy
 
 
 class DecisionLog:
@@ -86,7 +86,7 @@ class DecisionLog:
 
 
 def replay_loss(
-    model: GASAPolicy, env: NavEnv, episodes: list[Episode], log: DecisionLog, bf16: bool, weights=None
+    model: Policy, env: NavEnv, episodes: list[Episode], log: DecisionLog, bf16: bool, weights=None
 ) -> Tensor:
     """Sum over logged decisions of (weight x) cross-entropy against the expert label, in one batched forward."""
     if not len(log):

@@ -45,8 +45,8 @@ from policy.features import (
     panorama_batch,
     round_up,
 )
-from policy.model import GASAPolicy
 from policy.replay import DecisionLog, replay_loss
+from policy.variants import Policy
 from policy.view_cache import ViewEmbeddingCache
 
 FEEDBACKS = ("teacher", "sample", "expl_sample", "argmax")
@@ -70,7 +70,7 @@ class RolloutResult:
 
 
 def rollout(
-    model: GASAPolicy,
+    model: Policy,
     env: NavEnv,
     episodes: list[Episode],
     feedback: str,
@@ -130,7 +130,7 @@ class _InlineScorer:
     """The model's logits at each decision of a rollout, in collection order (no gradients): the candidates'
     embeddings of every decision so far stay in one table, and `node_embeddings` reads the log's recipes."""
 
-    def __init__(self, model: GASAPolicy, env: NavEnv, episodes: list[Episode], dtype, view_cache) -> None:
+    def __init__(self, model: Policy, env: NavEnv, episodes: list[Episode], dtype, view_cache) -> None:
         self.model, self.env, self.dtype, self.view_cache = model, env, dtype, view_cache
         self.memory = model.encode_instruction(instruction_batch(env, episodes, dtype))
         self.mem, self.mem_rows = self.memory, list(range(len(episodes)))

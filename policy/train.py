@@ -46,11 +46,11 @@ from policy.checkpoint import (
 )
 from policy.config import TrainConfig
 from policy.env import NavEnv
-from policy.model import GASAPolicy
 from policy.predict import predict, score_predictions
 from policy.replay import DecisionLog, replay_loss
 from policy.rollout import RolloutResult, rollout
 from policy.run_dir import METRICS_FILE, open_run, write_curve
+from policy.variants import Policy, build_policy
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +68,7 @@ def batch_at(n: int, batch_size: int, k: int, seed: int, stream: int) -> list[in
     return out
 
 
-def dagger_rollout(model: GASAPolicy, env: NavEnv, episodes: list[Episode], cfg: TrainConfig, **kw) -> RolloutResult:
+def dagger_rollout(model: Policy, env: NavEnv, episodes: list[Episode], cfg: TrainConfig, **kw) -> RolloutResult:
     """The DAgger rollout of one iteration, as `cfg` configures it (feedback, exploration, expert mix); `kw` go to
     `rollout` (max_steps, bf16, with_loss)."""
     return rollout(
@@ -110,7 +110,7 @@ def loss_chunks(log: DecisionLog, n_episodes: int, max_slots: int) -> list[tuple
 
 
 def iteration_backward(
-    model: GASAPolicy,
+    model: Policy,
     env: NavEnv,
     batches: tuple[list[Episode], list[Episode]],
     cfg: TrainConfig,
@@ -143,7 +143,7 @@ def iteration_backward(
     return total, n
 
 
-def apply_gradients(model: GASAPolicy, opt: torch.optim.Optimizer, clip: float) -> None:
+def apply_gradients(model: Policy, opt: torch.optim.Optimizer, clip: float) -> None:
     torch.nn.utils.clip_grad_norm_(model.parameters(), clip, foreach=True)
     opt.step()
 
@@ -201,7 +201,7 @@ def _check_instructions(store: LatentStore, episodes: list[Episode], source: str
         )
 
 
-def _evaluate(model: GASAPolicy, env: NavEnv, data: DataDir, cfg: TrainConfig) -> dict[str, dict[str, float]]:
+def _evaluate(model: Policy, env: NavEnv, data: DataDir, cfg: TrainConfig) -> dict[str, dict[str, float]]:
     out = {}
     for split in cfg.eval_splits:
         eps = data.episodes(split)[: cfg.eval_limit or None]
@@ -247,7 +247,7 @@ def train_policy(
         _check_instructions(latents, aug_eps, cfg.aug_path)
     env = NavEnv(data, latents, blind=cfg.blind)
     torch.manual_seed(cfg.seed)
-    model = GASAPolicy(cfg.policy, latents.d_model).train()
+    model = build_policy(cfg.policy, latents.d_model).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     with ExitStack() as held:  # the run directory's lock, released on every exit
         loop = open_run(out, cfg, latents, model, opt, resume, held, inputs=(data_dir,))

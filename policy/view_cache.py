@@ -7,7 +7,7 @@ import torch
 from torch import Tensor
 
 from policy.env import NavEnv
-from policy.model import GASAPolicy
+from policy.variants import Policy
 
 
 class ViewEmbeddingCache:
@@ -28,7 +28,7 @@ class ViewEmbeddingCache:
     def __len__(self) -> int:
         return len(self._slot)
 
-    def merged(self, model: GASAPolicy, env: NavEnv, rows: np.ndarray, dtype: torch.dtype) -> Tensor:
+    def merged(self, model: Policy, env: NavEnv, rows: np.ndarray, dtype: torch.dtype) -> Tensor:
         """[len(rows), H]: the merged embedding of each store row, computing only rows not seen before."""
         if model.training:
             raise ValueError("ViewEmbeddingCache: the model is in training mode (feature dropout is random)")
