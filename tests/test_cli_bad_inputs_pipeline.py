@@ -598,6 +598,16 @@ def _(root, bb):
     return Case(["demo-world", "--out", str(out), "--size", "tiny", "--seed", "-1"], "--seed", ">= 0", out)
 
 
+@case("cli_world_out_foreign_dir")
+def _(root, bb):
+    out = root / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    return Case(
+        ["demo-world", "--out", str(out), "--size", "tiny"], "mine", "not a demo world of seed 0", out / "world"
+    )
+
+
 @case("cli_world_preview_is_a_file")  # used to fail after the world was written
 def _(root, bb):
     out = root / "out" / "world"
