@@ -190,6 +190,35 @@ def tune_qformer(
     tune_qformer(cfg, data_dir, backbone, out, images=images, backbone_path=backbone_path, echo=typer.echo)
 
 
+imports = typer.Typer(help="Import checkpoints of other code bases.", no_args_is_help=True)
+app.add_typer(imports, name="import-official")
+
+
+@imports.command("policy")
+@command_boundary
+def import_official_policy(
+    checkpoint: Annotated[Path, opt("official checkpoint (.pt from its save(), or a .safetensors state dict)")],
+    out: Annotated[Path, opt("run directory to write (best.safetensors, config.json)")],
+    store: Annotated[Path, opt("latent store the policy will run on (its width must be the checkpoint's)")] = STORE,
+    heads: Annotated[int, opt("attention heads (not in the shapes; official: 12)")] = 12,
+) -> None:
+    """Import an official NavGPT-2 policy checkpoint as a variant 'official' run bound to --store."""
+    from policy.official_io import import_official
+
+    typer.echo(import_official(checkpoint, out, store, heads))
+
+
+@command("export-official")
+def export_official(
+    checkpoint: Annotated[Path, opt("our checkpoint of a variant 'official' policy")],
+    out: Annotated[Path, opt("official-layout .pt file to write")],
+) -> None:
+    """Write a variant 'official' checkpoint in the official NavGPT-2 layout ({'NavGPT': ...})."""
+    from policy.official_io import export_official as run
+
+    typer.echo(run(checkpoint, out))
+
+
 @command()
 def demo(
     world: Annotated[Path, opt("demo world dir")] = DEMO_DIR,

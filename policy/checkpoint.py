@@ -37,6 +37,7 @@ from policy.variants import Policy, build_policy
 
 FORMAT = "navgpt2-policy/1"
 LAST, BEST, OPT, CONFIG = "last.safetensors", "best.safetensors", "last.opt.pt", "config.json"
+CARRIED = "carried/"  # prefix of tensors a checkpoint carries but no policy loads (see `save_weights`)
 
 
 @dataclass(frozen=True)
@@ -46,9 +47,10 @@ class CheckpointMeta:
     d_model: int
     iteration: int
     numerics: dict = field(default_factory=dict)  # `pipeline.common.numerics.record()` of the run ({} if older)
+    official: dict = field(default_factory=dict)  # import-official: source, epoch, heads, key order ({} if trained)
 
 
-def _metadata(cfg: TrainConfig, store: LatentStore, iteration: int) -> dict[str, str]:
+def _metadata(cfg: TrainConfig, store: LatentStore, iteration: int, official: dict | None = None) -> dict[str, str]:
     """One metadata key holding sorted JSON: safetensors writes several keys in a random order, which would make
     equal checkpoints differ in bytes."""
     meta = {
@@ -58,13 +60,25 @@ def _metadata(cfg: TrainConfig, store: LatentStore, iteration: int) -> dict[str,
         "d_model": store.d_model,
         "iteration": iteration,
         "numerics": numerics.record(),
+        **({"official": official} if official else {}),
     }
     return {"navgpt2": json.dumps(meta, sort_keys=True)}
 
 
-def save_weights(path: Path, model: Policy, cfg: TrainConfig, store: LatentStore, iteration: int) -> None:
+def save_weights(
+    path: Path,
+    model: Policy,
+    cfg: TrainConfig,
+    store: LatentStore,
+    iteration: int,
+    carried: dict[str, torch.Tensor] | None = None,
+    official: dict | None = None,
+) -> None:
+    """The model's weights, plus `carried` tensors saved under `CARRIED` + name that no model reads (an imported
+    official checkpoint's never-read keys, kept for export-official)."""
     tensors = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
-    atomic_write_bytes(path, st_save(tensors, metadata=_metadata(cfg, store, iteration)))
+    tensors |= {CARRIED + k: v.detach().contiguous() for k, v in (carried or {}).items()}
+    atomic_write_bytes(path, st_save(tensors, metadata=_metadata(cfg, store, iteration, official)))
 
 
 def save_checkpoint(
@@ -127,7 +141,10 @@ def read_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], CheckpointM
     try:
         cfg = saved_train_config(meta["train_config"], path)
         numbers = meta.get("numerics", {})
-        info = CheckpointMeta(cfg, meta["store_identity"], int(meta["d_model"]), int(meta["iteration"]), numbers)
+        official = meta.get("official", {})
+        info = CheckpointMeta(
+            cfg, meta["store_identity"], int(meta["d_model"]), int(meta["iteration"]), numbers, official
+        )
     except (KeyError, ValueError) as e:
         raise InputError(path, f"checkpoint metadata is incomplete ({e})", field="__metadata__") from None
     return tensors, info
@@ -155,8 +172,13 @@ def load_policy(path: str | Path, store: LatentStore) -> tuple[Policy, Checkpoin
     tensors, meta = read_weights(path)
     check_store(path, meta, store)
     model = build_policy(meta.train.policy, meta.d_model)
-    model.load_state_dict(tensors)
+    model.load_state_dict(policy_tensors(tensors))
     return model.eval(), meta
+
+
+def policy_tensors(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A checkpoint's tensors less the `CARRIED` ones: what `load_state_dict` takes."""
+    return {k: v for k, v in tensors.items() if not k.startswith(CARRIED)}
 
 
 TRAINING_STATE_KEYS = ("iteration", "optimizer", "torch_rng", "loop")
@@ -183,4 +205,4 @@ def load_training_state(run_dir: Path) -> dict[str, Any]:
     return state
 
 
-__all__ = ["CheckpointMeta", "check_store", "load_policy", "read_weights", "save_checkpoint"]
+__all__ = ["CheckpointMeta", "check_store", "load_policy", "policy_tensors", "read_weights", "save_checkpoint"]

@@ -23,7 +23,7 @@ from pipeline.common.errors import InputError
 from pipeline.common.jsonio import atomic_write_bytes
 from pipeline.store.latents import LatentStore
 from pipeline.store.lock import LOCK_FILE, store_lock
-from policy.checkpoint import LAST, OPT, check_store, load_training_state, read_weights
+from policy.checkpoint import LAST, OPT, check_store, load_training_state, policy_tensors, read_weights
 from policy.config import TrainConfig
 from policy.model import GASAPolicy
 
@@ -117,7 +117,7 @@ def init_weights(model: GASAPolicy, cfg: TrainConfig, latents: LatentStore) -> N
         raise InputError(
             path, f"has another policy architecture ({', '.join(diff)}); init_from needs the same one", field="policy"
         )
-    model.load_state_dict(tensors)
+    model.load_state_dict(policy_tensors(tensors))
 
 
 def _lock_run(out: Path, held: ExitStack) -> None:

@@ -767,6 +767,134 @@ def _(root, request):
     return _reason_to(root, root / "pages", "pages", "not a directory")
 
 
+# ---------------------------------------------------------------- import-official policy, export-official
+
+OFFICIAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "official_policy" / "official_checkpoint.pt"
+
+
+def _official(root: Path) -> dict:
+    """The reference official checkpoint ({'NavGPT': ...}), loaded; skip loudly without ../shared/data."""
+    if not OFFICIAL.is_file():
+        pytest.skip(f"official reference checkpoint missing: {OFFICIAL}")
+    _world(root)
+    return torch.load(OFFICIAL, weights_only=True)
+
+
+def _import(root: Path, checkpoint: Path, bad: str, keyword: str, out: Path | None = None) -> Case:
+    out = out or root / "imported"
+    args = ["import-official", "policy", "--checkpoint", str(checkpoint), "--out", str(out)]
+    return Case([*args, "--store", str(root / "store"), "--heads", "4"], bad, keyword, out)
+
+
+@case("import_official_truncated")
+def _(root, request):
+    _official(root)
+    (root / "ckpt.pt").write_bytes(OFFICIAL.read_bytes()[: OFFICIAL.stat().st_size // 2])
+    return _import(root, root / "ckpt.pt", "ckpt.pt", "not a torch checkpoint")
+
+
+@case("import_official_not_a_checkpoint")
+def _(root, request):
+    _official(root)
+    (root / "ckpt.pt").write_text("epoch 2500\n")
+    return _import(root, root / "ckpt.pt", "ckpt.pt", "not a torch checkpoint")
+
+
+@case("import_official_safetensors_truncated")
+def _(root, request):
+    _official(root)
+    src = OFFICIAL.with_name("official_state_dict.safetensors")
+    (root / "ckpt.safetensors").write_bytes(src.read_bytes()[:1000])
+    return _import(root, root / "ckpt.safetensors", "ckpt.safetensors", "not a safetensors file")
+
+
+@case("import_official_pickle_needs_code")
+def _(root, request):
+    ckpt = _official(root)
+    ckpt["NavGPT"]["epoch"] = _Pwn(root / "pwned")
+    torch.save(ckpt, root / "ckpt.pt")
+    return _import(root, root / "ckpt.pt", "ckpt.pt", "refused: a pickle that needs code execution")
+
+
+@case("import_official_not_the_layout")
+def _(root, request):
+    torch.save({"model": {"epoch": 1}}, root / "ckpt.pt")
+    _official(root)
+    return _import(root, root / "ckpt.pt", "ckpt.pt", "expected the official layout")
+
+
+@case("import_official_missing_keys")
+def _(root, request):
+    ckpt = _official(root)
+    del ckpt["NavGPT"]["state_dict"]["policy.global_sap_head.net.0.weight"]
+    torch.save(ckpt, root / "ckpt.pt")
+    return _import(root, root / "ckpt.pt", "ckpt.pt", "missing keys: policy.global_sap_head.net.0.weight")
+
+
+@case("import_official_unknown_keys")
+def _(root, request):
+    ckpt = _official(root)
+    ckpt["NavGPT"]["state_dict"]["policy.extra_head.weight"] = torch.zeros(2)
+    torch.save(ckpt, root / "ckpt.pt")
+    return _import(root, root / "ckpt.pt", "ckpt.pt", "unknown keys: policy.extra_head.weight")
+
+
+@case("import_official_inconsistent_shape")
+def _(root, request):
+    ckpt = _official(root)
+    ckpt["NavGPT"]["state_dict"]["policy.global_sap_head.net.0.weight"] = torch.zeros(16, 15)
+    torch.save(ckpt, root / "ckpt.pt")
+    return _import(root, root / "ckpt.pt", "ckpt.pt", "inconsistent shapes: policy.global_sap_head")
+
+
+@case("import_official_heads_do_not_divide")
+def _(root, request):
+    _official(root)
+    c = _import(root, OFFICIAL, "official_checkpoint.pt", "cannot build the official policy")
+    return c._replace(args=[*c.args[:-1], "5"])
+
+
+@case("import_official_store_other_width")
+def _(root, request):
+    _official(root)
+    return _import(root, OFFICIAL, "store", "16-wide latents, the checkpoint .* reads 48-wide")
+
+
+@case("import_official_out_foreign_dir")
+def _(root, request):
+    _official(root)
+    (root / "mine").mkdir()
+    (root / "mine" / "notes.txt").write_text("mine")
+    c = _import(root, OFFICIAL, "mine", "non-empty directory without import-official.json", out=root / "mine")
+    return c._replace(output=root / "mine" / "best.safetensors")
+
+
+def _export(root: Path, checkpoint: Path, out: Path, bad: str, keyword: str) -> Case:
+    return Case(["export-official", "--checkpoint", str(checkpoint), "--out", str(out)], bad, keyword, out)
+
+
+@case("export_official_not_the_official_variant")
+def _(root, request):
+    _world(root, run=True)
+    ckpt = root / "run" / "best.safetensors"
+    return _export(root, ckpt, root / "out.pt", "best.safetensors", "only variant 'official' exports")
+
+
+@case("export_official_truncated")
+def _(root, request):
+    _world(root, run=True)
+    ckpt = root / "run" / "best.safetensors"
+    ckpt.write_bytes(ckpt.read_bytes()[:100])
+    return _export(root, ckpt, root / "out.pt", "best.safetensors", "not a safetensors checkpoint")
+
+
+@case("export_official_out_is_the_checkpoint")
+def _(root, request):
+    _world(root, run=True)
+    ckpt = root / "run" / "best.safetensors"
+    return _export(root, ckpt, ckpt, "best.safetensors", "is the input checkpoint")._replace(output=root / "none")
+
+
 # ---------------------------------------------------------------- extract into an unwritable place
 # (an OSError from zarr: cli.py `_cli` turns it into one line)
 
