@@ -316,7 +316,7 @@ def _(root, request):
     preset = root / "typo.json"
     preset.write_text(json.dumps({**TINY, "policy": {**TINY_POLICY, "match_binz": 8}}))
     return _train(
-        root, "typo.json", r"field 'policy.match_binz': unknown field \(PolicyConfig has: hidden, ", preset=preset
+        root, "typo.json", r"field 'policy.match_binz': unknown field \(PolicyConfig has: variant, hidden, ", preset=preset
     )
 
 
@@ -350,7 +350,7 @@ def _(root, request):
     return _train(
         root,
         "--set policy.match_binz",
-        r"unknown field \(PolicyConfig has: hidden, heads",
+        r"unknown field \(PolicyConfig has: variant, hidden, heads",
         "--set",
         "policy.match_binz=8",
     )
