@@ -48,8 +48,10 @@ def test_set_false_beats_a_presets_true(tmp_path):
 
 
 def test_named_flags_win_and_are_named_in_errors():
-    cfg = from_cli(TrainConfig, ["iterations=5"], "demo", "train", iterations=9, seed=None)
-    assert cfg.iterations == 9 and cfg.seed == 0  # None = the flag was not given
+    cfg = from_cli(TrainConfig, ["lr=0.5"], "demo", "train", iterations=9, seed=None)
+    assert cfg.iterations == 9 and cfg.seed == 0 and cfg.lr == 0.5  # None = the flag was not given
+    with pytest.raises(InputError, match=r"^--set iterations: is the option --iterations"):  # not one in silence
+        from_cli(TrainConfig, ["iterations=5"], "demo", "train", iterations=9)
     with pytest.raises(InputError, match=r"^--iterations: expected a positive int, got 0$"):
         from_cli(TrainConfig, [], "demo", "train", iterations=0)
     with pytest.raises(InputError, match=r"^--set lr: expected a positive number, got -1.0$"):
