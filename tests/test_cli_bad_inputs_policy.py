@@ -316,7 +316,10 @@ def _(root, request):
     preset = root / "typo.json"
     preset.write_text(json.dumps({**TINY, "policy": {**TINY_POLICY, "match_binz": 8}}))
     return _train(
-        root, "typo.json", r"field 'policy.match_binz': unknown field \(PolicyConfig has: variant, hidden, ", preset=preset
+        root,
+        "typo.json",
+        r"field 'policy.match_binz': unknown field \(PolicyConfig has: variant, hidden, ",
+        preset=preset,
     )
 
 
