@@ -10,6 +10,7 @@ import typer
 
 from pipeline.common.config import from_cli
 from pipeline.common.errors import InputError, command_boundary
+from pipeline.vlm.presets import DEFAULT_BACKBONE
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False)
 DEMO_DIR, STORE, RUN = Path("demo"), Path("runs/demo/latents.zarr"), Path("runs/demo/policy")
@@ -62,7 +63,7 @@ def extract(
     split: Annotated[str | None, opt("annotation split to extract (accumulates into --store)")] = None,
     data_dir: DataDir = DEMO_DIR,
     store: Store = STORE,
-    backbone: Backbone = "tiny",
+    backbone: Backbone = DEFAULT_BACKBONE,
     backbone_path: BackbonePath = None,
     images: Images = "demo",
     set_: Annotated[list[str] | None, opt("workers=N, device=cuda, dtype=fp32, batch_size=64, ...", "--set")] = None,
@@ -177,7 +178,7 @@ def pretrain_tiny(
 def tune_qformer(
     out: Annotated[Path, opt("stage-1 backbone dir to write")],
     data_dir: DataDir = DEMO_DIR,
-    backbone: Backbone = "tiny",
+    backbone: Backbone = DEFAULT_BACKBONE,
     backbone_path: BackbonePath = None,
     images: Images = "demo",
     preset: Preset = "demo",

@@ -60,6 +60,19 @@ def run_demo(cfg: DemoConfig, echo=print) -> str:
     t = time.perf_counter()
     best = cfg.run / "policy" / "best.safetensors"
     report = evaluate_checkpoint(best, store, cfg.world, "val_unseen", out_dir=cfg.run / "policy")
+    zeroed = evaluate_checkpoint(best, store, cfg.world, "val_unseen", blind=True)
     times["evaluate"] = time.perf_counter() - t
     timing = ", ".join(f"{k} {v:.0f} s" for k, v in times.items())
-    return f"val_unseen, best checkpoint ({timing}; total {sum(times.values()):.0f} s)\n{format_table(report)}"
+    head = f"val_unseen, best checkpoint ({timing}; total {sum(times.values()):.0f} s)"
+    return f"{head}\n{format_table(report)}\n{views_check(report.metrics, zeroed.metrics)}"
+
+
+def views_check(seen: dict[str, float], zeroed: dict[str, float]) -> str:
+    """One line: the same checkpoint's SR / SPL with its views and with its view latents zeroed (`--blind` at
+    evaluation only), and the difference: what the policy's decisions owe to what it sees."""
+    d_sr, d_spl = seen["SR"] - zeroed["SR"], seen["SPL"] - zeroed["SPL"]
+    return (
+        f"views check: SR / SPL {seen['SR']:.2f} / {seen['SPL']:.2f} with the views, {zeroed['SR']:.2f} / "
+        f"{zeroed['SPL']:.2f} with the view latents zeroed (same checkpoint): the views are worth {d_sr:+.2f} SR / "
+        f"{d_spl:+.2f} SPL"
+    )

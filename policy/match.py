@@ -29,6 +29,22 @@ MATCH_STEPS = 15  # grid rows: one per decision step (R2R max_action_len); later
 EPS = 1e-8
 
 
+def require_aligned_store(match_bins: int, manifest: dict, store) -> None:
+    """Refuse (InputError, one line) match features over a store whose backbone does not put views and words in
+    one space: on such latents the features are noise, and a policy trained on them is blind in effect."""
+    from pipeline.common.errors import InputError
+    from pipeline.vlm.presets import DEFAULT_BACKBONE, store_has_aligned_latents
+
+    if match_bins and not store_has_aligned_latents(manifest):
+        name = (manifest.get("backbone") or {}).get("name")
+        raise InputError(
+            store,
+            f"made with backbone {name!r}, whose view and word latents are not aligned; policy.match_bins="
+            f"{match_bins} (the view-instruction match features) needs an aligned backbone: extract a new --store "
+            f"with --backbone {DEFAULT_BACKBONE}, or train with --set policy.match_bins=0",
+        )
+
+
 def unit_rows(x: np.ndarray) -> np.ndarray:
     """Rows scaled to unit L2 norm in float32; all-zero rows stay zero."""
     x = np.asarray(x, dtype=np.float32)

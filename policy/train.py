@@ -46,6 +46,7 @@ from policy.checkpoint import (
 )
 from policy.config import TrainConfig
 from policy.env import NavEnv
+from policy.match import require_aligned_store
 from policy.predict import predict, score_predictions
 from policy.replay import DecisionLog, replay_loss
 from policy.rollout import RolloutResult, rollout
@@ -236,6 +237,7 @@ def train_policy(
         raise InputError(
             "--set policy.n_query", f"is {cfg.policy.n_query}, but the store {store} holds {latents.n_query} per view"
         )
+    require_aligned_store(cfg.policy.match_bins, latents.manifest, store)
     for split in (cfg.train_split, *cfg.eval_splits):
         latents.require_split(split)
         require_ground_truth(data.episodes(split), data.annotation_path(split), "trained on or scored")

@@ -692,6 +692,15 @@ def _(root, request):
     return _train(root, "--set policy.n_query", "holds 32 per view", "--set", "policy.n_query=7")
 
 
+@case("train_match_features_on_an_unaligned_store")  # the demo preset on a `tiny` store trained blind in effect
+def _(root, request):
+    keyword = r"backbone 'synthetic'.* not aligned; policy.match_bins=8 .* --backbone tiny-aligned-1800"
+    c = _train(root, "plain", keyword, store="plain", preset=root / "match.json")
+    write_random_store(root / "plain", root / "data", SPLITS, d_model=16, seed=0, aligned=False)
+    (root / "match.json").write_text(json.dumps({**TINY, "policy": {**TINY_POLICY, "match_bins": 8}}))
+    return c
+
+
 @case("train_set_a_field_that_has_an_option")  # --iterations used to win over --set without a word
 def _(root, request):
     return _train(root, "--set iterations", "is the option --iterations", "--set", "iterations=3", "--iterations", "2")

@@ -44,6 +44,7 @@ from pipeline.store.plan import (  # noqa: F401 (split_views re-exported)
     stale_plan,
 )
 from pipeline.store.provenance import backbone_fingerprint, code_version, file_sha256
+from pipeline.vlm.presets import DEFAULT_BACKBONE
 from pipeline.vlm.prompts import INSTRUCTION_TEMPLATE, VIEW_QUERY, view_prompt
 
 log = logging.getLogger(__name__)
@@ -57,7 +58,7 @@ class ExtractConfig:
     split: str  # annotation split whose scans and instructions are extracted
     data_dir: Path  # R2R-layout data dir
     store: Path  # zarr store to create or extend
-    backbone: str = "tiny"  # preset name from manifests/backbones.json
+    backbone: str = DEFAULT_BACKBONE  # preset name from manifests/backbones.json, or a backbone dir
     backbone_path: Path | None = None  # local HF directory of a real backbone (else the HF cache, offline)
     images: str = "demo"  # "demo" (render the demo world) | image dir | features .h5/.hdf5 | features .lmdb
     workers: int = 0  # 0: this process; N: a dask LocalCluster of N single-thread workers
@@ -123,7 +124,7 @@ def resolved_dtype(cfg: ExtractConfig, old_manifest: dict | None) -> str:
     return old if old in DTYPES[1:] else default_compute_dtype(cfg.device)
 
 
-def _identity(cfg: ExtractConfig, fingerprint: dict, source_fp: dict) -> dict:
+def _identity(cfg: ExtractConfig, fingerprint: dict, source_fp: dict, aligned: bool) -> dict:
     return {
         "schema_version": SCHEMA_VERSION,
         "backbone": fingerprint,
@@ -131,6 +132,7 @@ def _identity(cfg: ExtractConfig, fingerprint: dict, source_fp: dict) -> dict:
         "compute_dtype": cfg.dtype,
         "image_source": source_fp,
         "numerics": numerics.record(),  # not part of the identity: the same latents up to rounding
+        "aligned_latents": aligned,  # a property of the backbone (in the identity): what the match features need
     }
 
 
@@ -250,7 +252,9 @@ def _extract_locked(cfg: ExtractConfig, data: DataDir, backbone_dir: Path, fps: 
     group = _open_rw(store)
     old_manifest = dict(group.attrs).get("manifest")
     cfg = dataclasses.replace(cfg, dtype=resolved_dtype(cfg, old_manifest))
-    identity = _identity(cfg, *fps)
+    from pipeline.vlm.presets import aligned_latents
+
+    identity = _identity(cfg, *fps, aligned_latents(backbone_dir))
     if old_manifest:
         _check_identity(store, old_manifest, identity)
     pending_path = store / PENDING_FILE

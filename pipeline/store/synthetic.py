@@ -37,10 +37,12 @@ def write_random_store(
     seed: int = 0,
     tokens_per_instruction: int | None = None,
     extra_annotations: Sequence[str | Path] = (),
+    aligned: bool = True,
 ) -> Path:
     """Write a new store at `path` holding every candidate view and instruction of `splits`.
 
-    `extra_annotations`: augmentation files (PREVALENT format) whose instructions are added too. Latents are
+    `extra_annotations`: augmentation files (PREVALENT format) whose instructions are added too. `aligned`: the
+    manifest's `aligned_latents` (views and words drawn from one distribution, so the match features are defined). Latents are
     N(0, 1) float16, a pure function of (seed, chunk), so the same call writes the same bytes.
     """
     import zarr
@@ -108,6 +110,7 @@ def write_random_store(
         "n_query": N_QUERY,
         "shapes": {"views/latents": [n_views, N_QUERY, d_model], "instructions/latents": [n_tokens, d_model]},
         "code_version": "synthetic",
+        "aligned_latents": aligned,
     }
     g.attrs.update({"manifest": manifest})
     atomic_write_json(path / MANIFEST_FILE, manifest)

@@ -23,6 +23,7 @@ from pipeline.vlm import prompts
 QFORMER_SUBFOLDER = "qformer_tokenizer"  # where HF InstructBlipProcessor keeps the Q-former tokenizer
 STAGE1_WEIGHTS = "qformer.safetensors"
 PRETRAIN_FILE = "navgpt2_backbone.json"  # a `navgpt2 pretrain-tiny` dir: its recipe and scores
+TINY_RANDOM_FILE = "navgpt2_tiny.json"  # a `tiny-random` build: its seed and layer sizes
 # What stage 1 trains (paper Sec. 3.3; official `blip2_t5_instruct_nav.py` freezes the ViT and the LLM): the query
 # tokens, the Q-former (its text embeddings included), `ln_vision` (HF: vision_model.post_layernorm), the projection.
 STAGE1_PREFIXES = ("query_tokens", "qformer.", "vision_model.post_layernorm.", "language_projection.")

@@ -11,11 +11,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.common.errors import InputError
-from pipeline.vlm.backbone_dir import is_backbone_dir
+from pipeline.vlm.backbone_dir import TINY_RANDOM_FILE, is_backbone_dir
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 PRESETS_PATH = REPO_ROOT / "manifests" / "backbones.json"
 RANDOM_TINY = "tiny-random"  # the preset whose weights are drawn from a seed (pipeline.vlm.tiny)
+# the default of `extract` and `tune-qformer`: the aligned tiny, whose latents the demo preset's match features read
+DEFAULT_BACKBONE = "tiny-aligned-1800"
 
 
 @dataclass(frozen=True)
@@ -107,3 +109,30 @@ def _find_real(preset: BackbonePreset, backbone_path: str | Path | None) -> Path
         f"backbone '{preset.name}' not found; looked in {'; '.join(looked)}; download {preset.hf_id} on a machine "
         "with internet (hf download) and pass --backbone-path DIR",
     )
+
+
+def aligned_latents(backbone_dir: str | Path) -> bool:
+    """Whether a backbone's view latents and instruction-word latents lie in one space, which the view-instruction
+    match features (`policy.match_bins`) read. A real InstructBLIP: yes, the Q-former output is projected into the
+    LLM's input space (Dai et al. 2023); a `pretrain-tiny` dir: only if trained with the alignment loss
+    (`align_weight` > 0 in its recipe); a random `tiny-random` build: no; a stage-1 dir: as its base."""
+    from pipeline.common.jsonio import read_json
+    from pipeline.store.provenance import stage1_base
+    from pipeline.vlm.backbone_dir import PRETRAIN_FILE
+
+    base = stage1_base(backbone_dir) or Path(backbone_dir)
+    if (base / PRETRAIN_FILE).is_file():
+        recipe = read_json(base / PRETRAIN_FILE).get("pretrain", {}).get("recipe", {})
+        return float(recipe.get("align_weight") or 0.0) > 0.0
+    return not (base / TINY_RANDOM_FILE).is_file()
+
+
+def store_has_aligned_latents(manifest: dict) -> bool:
+    """`aligned_latents` of a store's manifest; a store extracted before the manifest recorded it is judged by its
+    backbone preset's name (an unknown directory counts as not aligned: re-extract to record it)."""
+    if "aligned_latents" in manifest:
+        return manifest["aligned_latents"] is True
+    preset = load_presets().get(str((manifest.get("backbone") or {}).get("name")))
+    if preset is None or preset.tiny is not None:
+        return False
+    return preset.hf_id is not None or aligned_latents(REPO_ROOT / preset.shipped)

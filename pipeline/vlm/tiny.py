@@ -28,7 +28,7 @@ from transformers import (
 )
 
 from pipeline.vlm import prompts
-from pipeline.vlm.backbone_dir import QFORMER_SUBFOLDER, fsync_tree
+from pipeline.vlm.backbone_dir import QFORMER_SUBFOLDER, TINY_RANDOM_FILE, fsync_tree
 from pipeline.vlm.presets import RANDOM_TINY, BackbonePreset, get_preset
 from pipeline.vlm.tokenizer import build_llm_tokenizer, build_qformer_tokenizer, corpus_sha256
 
@@ -136,7 +136,7 @@ def build_tiny_backbone(out_dir: str | Path, seed: int = 0, family: str = "t5") 
         llm.save_pretrained(tmp)
         qtok.save_pretrained(tmp / QFORMER_SUBFOLDER)
         BlipImageProcessorPil(size={"height": 224, "width": 224}).save_pretrained(tmp)
-        (tmp / "navgpt2_tiny.json").write_text(json.dumps({"seed": seed, "family": family, "spec": spec}, indent=2))
+        (tmp / TINY_RANDOM_FILE).write_text(json.dumps({"seed": seed, "family": family, "spec": spec}, indent=2))
         fsync_tree(tmp)
         try:
             os.rename(tmp, out_dir)

@@ -51,13 +51,12 @@ def test_config_presets_load_and_validate():
     assert (official.lr, official.batch_size, official.iterations, official.grad_clip) == (1e-5, 2, 200_000, 40.0)
     assert demo.batch_size >= 16 and demo.iterations < official.iterations
     assert load_train_config("demo", {"lr": 0.5}).lr == 0.5
-    # the vision check's recipe is the demo preset with the phrase-level match features, and its DAgger
-    # fine-tune keeps that architecture (init_from needs the same one) at a tenth of the rate
-    vision = load_train_config("demo_vision")
+    # the demo is the vision check's recipe: the views enter through the phrase-level match features alone, and
+    # its DAgger fine-tune keeps that architecture (init_from needs the same one) at a tenth of the rate
     dagger = load_train_config("demo_dagger")
     match = {"match_bins": 8, "match_only": True, "match_window": 3}
-    assert vision == override(demo, {"policy": match})
-    assert dagger.policy == vision.policy and dagger.lr == vision.lr / 10
+    assert demo.policy == override(demo, {"policy": match}).policy
+    assert dagger.policy == demo.policy and dagger.lr == demo.lr / 10
     assert dagger.mode == "bc+dagger" and dagger.bc_weight == 1.0
     assert dagger.dagger_feedback == "expl_sample"
     with pytest.raises(InputError, match="batch_size"):

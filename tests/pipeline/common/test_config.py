@@ -39,9 +39,9 @@ def test_set_overrides_are_typed_by_the_dataclass():
 
 def test_set_false_beats_a_presets_true(tmp_path):
     """The old CLI mapped booleans as `x or None`, so `--no-match-only` was ignored when the preset set it."""
-    assert load_train_config("demo_vision").policy.match_only is True
+    assert load_train_config("demo").policy.match_only is True
     sets = ["policy.match_only=false", "policy.match_bins=0", "policy.match_window=1", "official_loss=false"]
-    cfg = from_cli(TrainConfig, sets, "demo_vision", "train")
+    cfg = from_cli(TrainConfig, sets, "demo", "train")
     assert cfg.policy.match_only is False and cfg.policy.match_bins == 0
     preset = _write(tmp_path / "blind.json", {"blind": True})
     assert from_cli(TrainConfig, ["blind=false"], str(preset), "train").blind is False

@@ -27,6 +27,7 @@ def world(tmp_path_factory) -> Path:
 
 def _cfg(world: Path, store: Path, backbone: Path, split: str = "train", **kw) -> ExtractConfig:
     kw.setdefault("dtype", "fp32")
+    kw.setdefault("backbone", "tiny")  # the preset name the manifest records; `backbone_path` gives the weights
     return ExtractConfig(
         split=split,
         data_dir=world,
@@ -101,6 +102,7 @@ def test_manifest_round_trip(store):
     assert on_disk == st.manifest
     m = st.manifest
     assert m["backbone"]["name"] == "tiny" and m["backbone"]["d_model"] == 128
+    assert m["aligned_latents"] is False  # a random `tiny-random` build: its views and words share no space
     assert m["storage_dtype"] == "float16" and m["compute_dtype"] == "fp32"
     assert m["prompts"]["instruction"].startswith("You are navigating in an indoor environment")
     assert m["image_source"]["kind"] == "hdf5"
