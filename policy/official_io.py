@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import pickle
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -31,6 +30,7 @@ from torch import Tensor, nn
 
 from pipeline.common.errors import InputError
 from pipeline.common.jsonio import atomic_write_bytes, atomic_write_json, check_input_file
+from pipeline.common.torch_file import load_torch_file
 from pipeline.store.latents import LatentStore
 from pipeline.vlm.backbone_dir import check_out_dir, replace_dir
 from policy.checkpoint import BEST, CARRIED, read_weights, save_weights, write_config
@@ -63,14 +63,7 @@ def read_official(path: Path) -> tuple[dict[str, Tensor], int | None]:
         except (SafetensorError, ValueError) as e:
             raise InputError(path, f"not a safetensors file ({e})") from None
     else:
-        try:
-            raw = torch.load(path, weights_only=True, map_location="cpu")
-        except pickle.UnpicklingError as e:
-            first = (str(e).strip().splitlines() or [""])[0][:160]
-            raise InputError(path, f"refused: a pickle that needs code execution to load ({first})") from None
-        except Exception as e:  # RuntimeError / EOFError: truncated or not a torch zip
-            first = (str(e).strip().splitlines() or [""])[0][:160]
-            raise InputError(path, f"not a torch checkpoint ({type(e).__name__}: {first})") from None
+        raw = load_torch_file(path, "an official checkpoint")
         nav = raw.get("NavGPT") if isinstance(raw, dict) else None
         if isinstance(nav, dict) and isinstance(nav.get("state_dict"), dict):
             state, epoch = nav["state_dict"], nav.get("epoch")
