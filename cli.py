@@ -208,6 +208,20 @@ def import_official_policy(
     typer.echo(import_official(checkpoint, out, store, heads))
 
 
+@imports.command("qformer")
+@command_boundary
+def import_official_qformer(
+    checkpoint: Annotated[Path, opt("LAVIS InstructBLIP checkpoint (.pth: {'model': state_dict, ...})")],
+    out: Annotated[Path, opt("stage-1 backbone dir to write (for --backbone of extract, reason, tune-qformer)")],
+    base: Annotated[str, opt("backbone preset or dir giving the rest: ViT, LLM, tokenizers, processor")],
+    backbone_path: BackbonePath = None,
+) -> None:
+    """Import a LAVIS (official NavGPT-2 stage-1) Q-former checkpoint as a backbone dir over --base."""
+    from pipeline.vlm.official_qformer import import_qformer
+
+    typer.echo(import_qformer(checkpoint, base, out, backbone_path))
+
+
 @command("export-official")
 def export_official(
     checkpoint: Annotated[Path, opt("our checkpoint of a variant 'official' policy")],

@@ -190,3 +190,36 @@ def tiny_world(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("world") / "tiny"
     generate_world(out, seed=0, size="tiny")
     return out
+
+
+def lavis_state_dict(backbone_dir: Path, seed: int = 0) -> dict:
+    """A LAVIS-layout stage-1 state dict (`Qformer.bert.*`, `query_tokens`, `t5_proj`, `ln_vision`, the
+    `position_ids` buffer) with the shapes of a backbone dir, every tensor moved off the backbone's by N(0, 0.05)."""
+    import torch
+    from transformers import InstructBlipConfig, InstructBlipForConditionalGeneration
+
+    from pipeline.vlm.backbone_dir import STAGE1_PREFIXES
+    from pipeline.vlm.official_qformer import POSITION_IDS, lavis_names
+
+    config = InstructBlipConfig.from_pretrained(backbone_dir, local_files_only=True)
+    model = InstructBlipForConditionalGeneration.from_pretrained(backbone_dir, local_files_only=True)
+    g = torch.Generator().manual_seed(seed)
+    state = {}
+    for k, p in model.named_parameters():
+        if k.startswith(STAGE1_PREFIXES):
+            (name,) = lavis_names(k, "t5")
+            state[name] = p.detach() + 0.05 * torch.randn(p.shape, generator=g)
+    state[POSITION_IDS] = torch.arange(config.qformer_config.max_position_embeddings)[None]
+    return state
+
+
+def write_lavis_checkpoint(path: Path, state: dict) -> Path:
+    """`state` in the file layout LAVIS `RunnerBase._save_checkpoint` writes."""
+    import torch
+
+    config = {"model": {"arch": "blip2_t5_instruct_nav", "model_type": "flant5xl"}, "run": {"max_epoch": 20}}
+    torch.save(
+        {"model": state, "optimizer": {"state": {}, "param_groups": []}, "config": config, "scaler": None, "epoch": 3},
+        path,
+    )
+    return path

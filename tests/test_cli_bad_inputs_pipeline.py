@@ -8,6 +8,7 @@ store in the pending state, and a reader must refuse it.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
@@ -18,7 +19,14 @@ from typing import NamedTuple
 
 import numpy as np
 import pytest
-from conftest import LINE_EDGES, LINE_NODES, write_feature_world, write_scan
+from conftest import (
+    LINE_EDGES,
+    LINE_NODES,
+    lavis_state_dict,
+    write_feature_world,
+    write_lavis_checkpoint,
+    write_scan,
+)
 from typer.testing import CliRunner
 
 from cli import app
@@ -951,6 +959,106 @@ def _(root, bb):
     write_feature_world(root)
     path = _lmdb(root, b"\xc1\xc1 not msgpack")
     return _extract(root, bb, "feats.lmdb", "not msgpack", images=str(path), pending_ok=True)
+
+
+# ---------------------------------------------------------------- import-official qformer (LAVIS checkpoints)
+
+
+class _Pwn:
+    """A pickled object that, if unpickled by a full unpickler, creates `marker`."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path.touch, (Path(self.marker),))
+
+
+@functools.cache
+def _lavis(bb: Path) -> dict:
+    return lavis_state_dict(bb)
+
+
+def _qformer(root: Path, bb: Path, keyword: str, state=None, bad: str = "ckpt.pth", out: Path | None = None) -> Case:
+    """`import-official qformer` of root/ckpt.pth (a LAVIS checkpoint of `state`, when given) over the tiny base."""
+    if state is not None:
+        write_lavis_checkpoint(root / "ckpt.pth", state)
+    out = out or root / "imported"
+    args = ["import-official", "qformer", "--checkpoint", str(root / "ckpt.pth"), "--base", str(bb), "--out", str(out)]
+    return Case(args, bad, keyword, out / "navgpt2_stage1.json")
+
+
+@case("import_qformer_truncated")
+def _(root, bb):
+    write_lavis_checkpoint(root / "full.pth", _lavis(bb))
+    (root / "ckpt.pth").write_bytes((root / "full.pth").read_bytes()[:5000])
+    return _qformer(root, bb, "not a torch checkpoint")
+
+
+@case("import_qformer_not_a_checkpoint")
+def _(root, bb):
+    (root / "ckpt.pth").write_text("model: blip2_t5_instruct_nav\n")
+    return _qformer(root, bb, "not a torch checkpoint")
+
+
+@case("import_qformer_pickle_needs_code")
+def _(root, bb):
+    import torch
+
+    torch.save({"model": dict(_lavis(bb)), "epoch": _Pwn(root / "pwned")}, root / "ckpt.pth")
+    c = _qformer(root, bb, "refused: a pickle that needs code execution")
+    return c._replace(output=root / "pwned")
+
+
+@case("import_qformer_not_the_layout")
+def _(root, bb):
+    import torch
+
+    torch.save({"model": {}, "epoch": 3}, root / "ckpt.pth")
+    return _qformer(root, bb, r"expected a LAVIS checkpoint \{'model': state_dict")
+
+
+@case("import_qformer_missing_keys")
+def _(root, bb):
+    state = dict(_lavis(bb))
+    del state["Qformer.bert.encoder.layer.1.output_query.dense.weight"]
+    return _qformer(root, bb, "missing keys: Qformer.bert.encoder.layer.1.output_query.dense.weight", state)
+
+
+@case("import_qformer_unknown_keys")
+def _(root, bb):
+    import torch
+
+    state = dict(_lavis(bb)) | {"Qformer.cls.predictions.bias": torch.zeros(3)}
+    return _qformer(root, bb, "unknown keys: Qformer.cls.predictions.bias", state)
+
+
+@case("import_qformer_shape_mismatch")
+def _(root, bb):
+    import torch
+
+    state = dict(_lavis(bb)) | {"t5_proj.weight": torch.zeros(2048, 128)}  # FlanT5-XL's width on the tiny base
+    return _qformer(root, bb, r"shapes differ from the base .*t5_proj.weight \[2048, 128\]", state)
+
+
+@case("import_qformer_position_ids_not_a_count")
+def _(root, bb):
+    state = dict(_lavis(bb))
+    state["Qformer.bert.embeddings.position_ids"] = state["Qformer.bert.embeddings.position_ids"].flip(-1)
+    return _qformer(root, bb, "position_ids is not 0..N-1", state)
+
+
+@case("import_qformer_out_foreign_dir")
+def _(root, bb):
+    _dump(root / "mine" / "notes.json", {"mine": 1})
+    c = _qformer(root, bb, "non-empty directory without import-official.json", _lavis(bb), "mine", root / "mine")
+    return c
+
+
+@case("import_qformer_base_not_a_backbone")
+def _(root, bb):
+    c = _qformer(root, bb, "unknown backbone 'nothere'", _lavis(bb), "backbones.json")
+    return c._replace(args=[*c.args[:5], "nothere", *c.args[6:]])
 
 
 # ---------------------------------------------------------------- the run

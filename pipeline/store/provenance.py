@@ -41,6 +41,7 @@ def code_version() -> str:
 
 
 STAGE1_FILE = "navgpt2_stage1.json"  # a `navgpt2 tune-qformer` dir: base backbone reference + tuned Q-former
+POST_LN_EPS = "post_layernorm_eps"  # STAGE1_FILE key: the eps of `ln_vision` where it is not the ViT's (LAVIS 1e-5)
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -59,6 +60,17 @@ def stage1_base(backbone_dir: str | Path) -> Path | None:
     if not (base / "config.json").is_file():
         raise InputError(meta_path, f"base backbone {base} not found (no config.json)", field="base.path")
     return base
+
+
+def _config_hash(cfg_path: Path, stage1_dir: Path | None) -> str:
+    """sha256 of the config file, with the `post_layernorm_eps` a stage-1 dir sets (an imported `ln_vision`)."""
+    h = file_sha256(cfg_path)
+    if stage1_dir is None:
+        return h
+    from pipeline.common.jsonio import read_json
+
+    eps = read_json(stage1_dir / STAGE1_FILE).get(POST_LN_EPS)
+    return h if eps is None else hashlib.sha256(f"{h}\n{POST_LN_EPS}={eps!r}".encode()).hexdigest()
 
 
 def backbone_fingerprint(backbone_dir: str | Path, name: str) -> dict[str, Any]:
@@ -87,6 +99,6 @@ def backbone_fingerprint(backbone_dir: str | Path, name: str) -> dict[str, Any]:
         "family": family,
         "d_model": d_model,
         "vision_hidden": int(cfg.get("vision_config", {}).get("hidden_size", 0)),
-        "config_hash": file_sha256(cfg_path)[:16],
+        "config_hash": _config_hash(cfg_path, backbone_dir if base is not None else None)[:16],
         "weights_hash": h.hexdigest()[:16],
     }

@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import logging
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -191,24 +189,15 @@ def _trainable(model) -> list[tuple[str, torch.nn.Parameter]]:
 
 
 def _write_output(out_dir: Path, vlm, base_dir: Path, manifest: dict) -> None:
-    """base reference + tuned tensors + manifest, swapped in whole by `replace_dir` (never half a backbone)."""
-    from safetensors.torch import save_file
+    """base reference + tuned tensors (+ a vision tower that the input stage-1 dir carried) + manifest."""
+    from pipeline.store.provenance import POST_LN_EPS
+    from pipeline.vlm.loading import write_stage1_dir
 
-    from pipeline.store.provenance import STAGE1_FILE
-    from pipeline.vlm.backbone_dir import STAGE1_WEIGHTS, replace_dir, weights_digest
-
-    def write(tmp: Path) -> None:
-        save_file({n: p.detach().float().contiguous() for n, p in _trainable(vlm.model)}, tmp / STAGE1_WEIGHTS)
-        repo = Path(__file__).resolve().parents[2]
-        ref = (
-            os.path.relpath(base_dir.resolve(), repo)
-            if base_dir.resolve().is_relative_to(repo)
-            else str(base_dir.resolve())
-        )
-        meta = {"base": {"path": ref, "weights_hash": weights_digest(base_dir)}, **manifest}
-        (tmp / STAGE1_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
-
-    replace_dir(out_dir, write, STAGE1_FILE)
+    tensors = dict(_trainable(vlm.model))
+    tensors |= {n: p for n, p in vlm.model.named_parameters() if n in vlm.overlaid and n not in tensors}
+    if vlm.post_layernorm_eps != vlm.model.config.vision_config.layer_norm_eps:  # an imported ln_vision's eps
+        manifest = {**manifest, POST_LN_EPS: vlm.post_layernorm_eps}
+    write_stage1_dir(out_dir, tensors, base_dir, manifest)
 
 
 def tune_qformer(
@@ -241,8 +230,8 @@ def tune_qformer(
     if cfg.val_limit:
         val = val[: cfg.val_limit]
     vlm = vlm_mod.FrozenVLM.load(base_dir, name=backbone)
-    if vlm.stage1_of is not None:
-        raise InputError(base_dir, "is already a stage-1 backbone; tune its base instead")
+    if vlm.stage1_of is not None:  # tune on from a stage-1 dir (e.g. an imported one): the result is over its base
+        base_dir = vlm.stage1_of
     feats = ViewFeatures(vlm, make_source(images, data_dir))
     targets = record_targets(data, val)
     t0 = time.perf_counter()

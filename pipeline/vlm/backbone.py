@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from pipeline.common.errors import InputError
-from pipeline.store.provenance import STAGE1_FILE
+from pipeline.store.provenance import POST_LN_EPS, STAGE1_FILE
 from pipeline.vlm import prompts
 from pipeline.vlm.backbone_dir import PRETRAIN_FILE, QFORMER_SUBFOLDER, config_digest, replace_dir, weights_digest
 from pipeline.vlm.loading import LoadedBackbone, checked_stage1_base, load_hf_backbone, marker_span, overlay_stage1
@@ -40,6 +40,7 @@ class FrozenVLM:
         self.image_processor, self.path, self.name, self.family = parts.image_processor, path, name, family
         self.new_token_ids = parts.new_token_ids
         self.stage1_of: Path | None = None  # base backbone dir when this is a stage-1 (tuned Q-former) backbone
+        self.overlaid: set[str] = set()  # the parameters a stage-1 dir overwrote on its base
         cfg = model.config
         self.d_model = int(cfg.text_config.hidden_size if family == "llama" else cfg.text_config.d_model)
         self.num_query_tokens = int(cfg.num_query_tokens)
@@ -60,7 +61,7 @@ class FrozenVLM:
         if (path / STAGE1_FILE).is_file():
             base_dir = checked_stage1_base(path)
             vlm = cls.load(base_dir, device=device, dtype=dtype, name=name or path.name)
-            overlay_stage1(vlm.model, path)
+            vlm.overlaid = overlay_stage1(vlm.model, path)
             vlm.path, vlm.stage1_of = path, base_dir
             return vlm
         return cls(load_hf_backbone(path, device, dtype), path, name or path.name)
@@ -86,7 +87,15 @@ class FrozenVLM:
         """sha256 of what besides the weights fixes the outputs: model config, added tokens, tokenizer and
         image-processor files (volatile keys such as the transformers version and the dtype left out)."""
         files_dir = self.stage1_of or self.path  # a stage-1 dir uses its base's tokenizers and image processor
-        return config_digest(self.model.config.to_dict(), self.new_token_ids, files_dir)
+        config = self.model.config.to_dict()
+        eps = self.post_layernorm_eps
+        if eps != self.model.config.vision_config.layer_norm_eps:  # set by a stage-1 dir (an imported ln_vision)
+            config[POST_LN_EPS] = eps
+        return config_digest(config, self.new_token_ids, files_dir)
+
+    @property
+    def post_layernorm_eps(self) -> float:
+        return float(self.model.vision_model.post_layernorm.eps)
 
     def preprocess(self, images: Sequence[np.ndarray]) -> torch.Tensor:
         """uint8 [H, W, 3] images -> [n, 3, 224, 224] float pixel values (bicubic resize, CLIP mean/std)."""

@@ -26,6 +26,8 @@ PRETRAIN_FILE = "navgpt2_backbone.json"  # a `navgpt2 pretrain-tiny` dir: its re
 # What stage 1 trains (paper Sec. 3.3; official `blip2_t5_instruct_nav.py` freezes the ViT and the LLM): the query
 # tokens, the Q-former (its text embeddings included), `ln_vision` (HF: vision_model.post_layernorm), the projection.
 STAGE1_PREFIXES = ("query_tokens", "qformer.", "vision_model.post_layernorm.", "language_projection.")
+# A stage-1 dir may also hold the whole vision tower (an imported LAVIS checkpoint of a tuned ViT, freeze_vit=False).
+VISION_PREFIX = "vision_model."
 # Besides the weights, the files that fix a backbone's outputs (tokenizers, image processor), where present.
 CONFIG_FILES = (
     "tokenizer.json",

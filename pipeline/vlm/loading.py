@@ -11,8 +11,10 @@ official code maps them all to `</s>`).
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
-from collections.abc import Iterator, Sequence
+import os
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -27,9 +29,16 @@ from transformers import (
 )
 
 from pipeline.common.errors import InputError
-from pipeline.store.provenance import STAGE1_FILE, stage1_base
+from pipeline.store.provenance import POST_LN_EPS, STAGE1_FILE, stage1_base
 from pipeline.vlm import prompts
-from pipeline.vlm.backbone_dir import QFORMER_SUBFOLDER, STAGE1_PREFIXES, STAGE1_WEIGHTS, weights_digest
+from pipeline.vlm.backbone_dir import (
+    QFORMER_SUBFOLDER,
+    STAGE1_PREFIXES,
+    STAGE1_WEIGHTS,
+    VISION_PREFIX,
+    replace_dir,
+    weights_digest,
+)
 
 transformers.utils.logging.disable_progress_bar()  # as pipeline.vlm.tiny: no bars in logs and test output
 
@@ -163,9 +172,10 @@ def checked_stage1_base(path: Path) -> Path:
     return base_dir
 
 
-def overlay_stage1(model: Any, path: Path) -> None:
-    """Overwrite the stage-1 parameters (`STAGE1_PREFIXES`) of the loaded base `model` with a stage-1 directory's
-    tuned tensors; refuses a tensor set or a shape that differs from the base's."""
+def overlay_stage1(model: Any, path: Path) -> set[str]:
+    """Overwrite the stage-1 parameters (`STAGE1_PREFIXES`, and the whole vision tower where the directory holds it)
+    of the loaded base `model` with a stage-1 directory's tensors; refuses a tensor set or a shape that differs
+    from the base's. Returns the names overwritten."""
     from safetensors.torch import load_file
 
     try:
@@ -174,8 +184,9 @@ def overlay_stage1(model: Any, path: Path) -> None:
         raise InputError(path / STAGE1_WEIGHTS, f"cannot read the tuned Q-former ({e})") from None
     params = dict(model.named_parameters())
     want = {k for k in params if k.startswith(STAGE1_PREFIXES)}
-    if set(tuned) != want:
-        odd = sorted(set(tuned) ^ want)[0]
+    with_vit = want | {k for k in params if k.startswith(VISION_PREFIX)}
+    if set(tuned) not in (want, with_vit):
+        odd = sorted(set(tuned) ^ (with_vit if set(tuned) - want else want))[0]
         raise InputError(path / STAGE1_WEIGHTS, f"tensor set differs from the base's stage-1 parameters (e.g. {odd!r})")
     with torch.no_grad():
         for k, v in tuned.items():
@@ -185,3 +196,45 @@ def overlay_stage1(model: Any, path: Path) -> None:
                     f"tensor {k!r} has shape {tuple(v.shape)}, base has {tuple(params[k].shape)}",
                 )
             params[k].copy_(v.to(params[k].dtype))
+    _set_post_layernorm_eps(model, path)
+    return set(tuned)
+
+
+def _set_post_layernorm_eps(model: Any, path: Path) -> None:
+    """Give `vision_model.post_layernorm` the eps a stage-1 dir records (an imported LAVIS `ln_vision`: 1e-5,
+    where transformers' port uses the ViT's 1e-6)."""
+    from pipeline.common.jsonio import read_json
+
+    eps = read_json(path / STAGE1_FILE).get(POST_LN_EPS)
+    if eps is None:
+        return
+    if isinstance(eps, bool) or not isinstance(eps, float) or not 0 < eps < 1:
+        raise InputError(path / STAGE1_FILE, f"expected a float in (0, 1), got {eps!r}", field=POST_LN_EPS)
+    model.vision_model.post_layernorm.eps = eps
+
+
+def write_stage1_dir(
+    out_dir: Path,
+    tensors: dict[str, torch.Tensor],
+    base_dir: Path,
+    manifest: dict,
+    marker: str = STAGE1_FILE,
+    extra: Callable[[Path], None] | None = None,
+) -> None:
+    """A stage-1 directory: `tensors` (float32) over the base `base_dir` (referenced repo-relative where it lies in
+    the repository, with the hash of its weights) + `manifest`, swapped in whole by `replace_dir` (never half a
+    backbone); `extra(tmp)` writes further files, `marker` among them when it is not `STAGE1_FILE`."""
+    from safetensors.torch import save_file
+
+    from pipeline.store.provenance import REPO_ROOT
+
+    def write(tmp: Path) -> None:
+        save_file({n: t.detach().float().contiguous() for n, t in tensors.items()}, tmp / STAGE1_WEIGHTS)
+        resolved = base_dir.resolve()
+        ref = os.path.relpath(resolved, REPO_ROOT) if resolved.is_relative_to(REPO_ROOT) else str(resolved)
+        meta = {"base": {"path": ref, "weights_hash": weights_digest(base_dir)}, **manifest}
+        (tmp / STAGE1_FILE).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        if extra is not None:
+            extra(tmp)
+
+    replace_dir(out_dir, write, marker)
