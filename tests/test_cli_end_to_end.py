@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
+from conftest import lavis_state_dict, write_lavis_checkpoint
 from typer.testing import CliRunner
 
 from cli import app
@@ -175,3 +176,15 @@ def test_reason_on_the_test_split_explains_without_scoring(pipeline_run, tmp_pat
     steps = [json.loads(x) for x in (tmp_path / "reasoning.jsonl").read_text().splitlines()]
     assert steps and "\n1 episodes, " in out
     assert "SPL" not in out and "has no ground truth" not in out
+
+
+def test_reason_takes_an_imported_official_qformer(pipeline_run, tmp_path):
+    """`reason --backbone DIR` with a dir from `import-official qformer` (a LAVIS checkpoint over the tiny)."""
+    ckpt = write_lavis_checkpoint(tmp_path / "lavis.pth", lavis_state_dict(pipeline_run["backbone"]))
+    imported = tmp_path / "imported"
+    base = str(pipeline_run["backbone"])
+    _ok("import-official", "qformer", "--checkpoint", str(ckpt), "--base", base, "--out", str(imported))
+    args = _checkpoint_args(pipeline_run, "val_unseen") + ["--limit", "1", "--backbone", str(imported)]
+    out = _ok("reason", *args, "--set", "num_beams=1", "--set", "max_new_tokens=4", "--out", str(tmp_path / "r"))
+    steps = [json.loads(x) for x in (tmp_path / "r" / "reasoning.jsonl").read_text().splitlines()]
+    assert steps and all(s["step"] == i for i, s in enumerate(steps)) and "\n1 episodes, " in out
