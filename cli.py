@@ -23,7 +23,7 @@ DataDir = Annotated[Path, opt("R2R-layout data dir (connectivity/, annotations/)
 Store = Annotated[Path, opt("zarr latent store")]
 Backbone = Annotated[str, opt("VLM preset (manifests/backbones.json) or a backbone dir (e.g. from tune-qformer)")]
 BackbonePath = Annotated[Path | None, opt("local HF dir of the backbone (else the HF cache, offline)")]
-Images = Annotated[str, opt("'demo', a view-image dir, or ViT features .h5/.lmdb")]
+Images = Annotated[str, opt("'demo', 'mp3d:DIR' (Matterport3D skyboxes), a view-image dir, or ViT features .h5/.lmdb")]
 Preset = Annotated[str, opt("a manifests/<kind>_<name>.json name or a JSON path ('official': the paper's)")]
 Sets = Annotated[list[str] | None, opt("override a config field, e.g. policy.match_bins=8 (docs/training.md)", "--set")]
 
@@ -81,6 +81,49 @@ def extract(
     paths = dict(split=split, data_dir=data_dir, store=store, backbone_path=backbone_path)
     cfg = from_cli(ExtractConfig, set_, backbone=backbone, images=images, **paths)
     typer.echo(run_extract(cfg).paragraph())
+
+
+@command("render-views")
+def render_views(
+    images: Annotated[str, opt("mp3d:DIR, DIR = the Matterport3D v1/scans folder (zips or unzipped)")],
+    scan: Annotated[str, opt("scan id")],
+    out: Annotated[Path, opt("directory of PNGs (or the .h5 file with --format hdf5)")],
+    data_dir: DataDir = DEMO_DIR,
+    viewpoint: Annotated[list[str] | None, opt("viewpoint to render (repeatable; default: all of the scan)")] = None,
+    heading: Annotated[float | None, opt("one view at this heading (rad, clockwise) instead of the 36")] = None,
+    elevation: Annotated[float | None, opt("with --heading: its elevation (rad, up), default 0")] = None,
+    size: Annotated[str, opt("WIDTHxHEIGHT")] = "640x480",
+    vfov_deg: Annotated[float, opt("vertical field of view, degrees")] = 60.0,
+    format: Annotated[str, opt("png | hdf5")] = "png",
+) -> None:
+    """Render MatterSim-exact views of a scan's viewpoints from the Matterport3D skyboxes (no simulator)."""
+    from pipeline.mp3d.render import Camera
+    from pipeline.store.render_views import RenderViewsConfig, parse_size, render_views_job
+
+    if elevation is not None and heading is None:
+        raise InputError("--elevation", "goes with --heading (without it, the 36 discretised views are written)")
+    w, h = parse_size(size)
+    cfg = RenderViewsConfig(
+        data_dir, images, scan, out, tuple(viewpoint or ()), heading, elevation or 0.0, Camera(w, h, vfov_deg), format
+    )
+    typer.echo(render_views_job(cfg))
+
+
+@command("extract-features")
+def extract_features(
+    out: Annotated[Path, opt("feature file: .h5 (duet-hdf5) or LMDB directory (navgpt2-lmdb)")],
+    format: Annotated[str, opt("duet-hdf5 (VLN-DUET, ScaleVLN) | navgpt2-lmdb (official NavGPT-2)")],
+    data_dir: DataDir = DEMO_DIR,
+    images: Annotated[str, opt("'mp3d:DIR', 'demo' or a view-image dir")] = "demo",
+    backbone: Backbone = "tiny",
+    backbone_path: BackbonePath = None,
+    scan: Annotated[list[str] | None, opt("scan to extract (repeatable; default: all of the data dir)")] = None,
+) -> None:
+    """Write the frozen ViT's features of every viewpoint's views in DUET's HDF5 or NavGPT-2's LMDB layout."""
+    from pipeline.store.feature_files import FeatureFileConfig, extract_feature_file
+
+    cfg = FeatureFileConfig(data_dir, images, out, format, backbone, backbone_path, tuple(scan or ()))
+    typer.echo(extract_feature_file(cfg))
 
 
 @command("train-policy")

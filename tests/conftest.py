@@ -190,3 +190,38 @@ def tiny_world(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("world") / "tiny"
     generate_world(out, seed=0, size="tiny")
     return out
+
+
+def write_skyboxes(scans_dir: Path, scan: str, viewpoints, face: int = 16, layout: str = "small", seed: int = 0):
+    """Random skybox JPEGs of `face` x `face` texels per face in the Matterport3D layout: `small` (the combined
+    `{vp}_skybox_small.jpg`), `sami` (six `{vp}_skybox{k}_sami.jpg`) or `zip` (the six faces in
+    `{scan}/matterport_skybox_images.zip`, as downloaded), face k in column block k.
+    Returns the `matterport_skybox_images` folder (absent for `zip`)."""
+    import io
+    import zipfile
+
+    import numpy as np
+    from PIL import Image
+
+    rng = np.random.default_rng(seed)
+    folder = scans_dir / scan / "matterport_skybox_images"
+    folder.mkdir(parents=True, exist_ok=True)
+    members = {}
+    for vp in viewpoints:
+        img = rng.integers(0, 256, (face, 6 * face, 3), dtype=np.uint8)
+        if layout == "small":
+            Image.fromarray(img).save(folder / f"{vp}_skybox_small.jpg", quality=95)
+            continue
+        for k in range(6):
+            buf = io.BytesIO()
+            Image.fromarray(img[:, k * face : (k + 1) * face]).save(buf, format="JPEG", quality=95)
+            members[f"{scan}/matterport_skybox_images/{vp}_skybox{k}_sami.jpg"] = buf.getvalue()
+    if layout == "sami":
+        for name, data in members.items():
+            (scans_dir / name).write_bytes(data)
+    elif layout == "zip":
+        folder.rmdir()
+        with zipfile.ZipFile(scans_dir / scan / "matterport_skybox_images.zip", "w") as zf:
+            for name, data in members.items():
+                zf.writestr(name, data)
+    return folder

@@ -24,6 +24,7 @@ class Connectivity(NamedTuple):
     included: np.ndarray  # [N] bool
     unobstructed: np.ndarray  # [N, N] bool, row i = viewpoint i's own list
     heights: np.ndarray  # [N] float64 camera height above the floor (NaN where absent)
+    rotations: np.ndarray | None = None  # [N, 3, 3] float64 camera-to-world rotation (the pose's 3x3 part)
 
 
 def read_connectivity(path: str | Path, scan: str | None = None) -> Connectivity:
@@ -39,6 +40,7 @@ def read_connectivity(path: str | Path, scan: str | None = None) -> Connectivity
     included = np.zeros(n, dtype=bool)
     unobstructed = np.zeros((n, n), dtype=bool)
     heights = np.full(n, np.nan)
+    rotations = np.zeros((n, 3, 3), dtype=np.float64)
     for i, item in enumerate(data):
         if not isinstance(item, dict):
             raise InputError(path, "expected an object per viewpoint", record=i)
@@ -56,6 +58,7 @@ def read_connectivity(path: str | Path, scan: str | None = None) -> Connectivity
         if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in pose):
             raise InputError(path, "expected 16 finite numbers", record=image_id, field="pose")
         positions[i] = (pose[3], pose[7], pose[11])
+        rotations[i] = np.asarray(pose, dtype=np.float64).reshape(4, 4)[:3, :3]
         if not isinstance(item["included"], bool):
             raise InputError(path, "expected true or false", record=image_id, field="included")
         included[i] = item["included"]
@@ -79,4 +82,4 @@ def read_connectivity(path: str | Path, scan: str | None = None) -> Connectivity
     if len(set(ids)) != n:
         dup = next(v for v in ids if ids.count(v) > 1)
         raise InputError(path, f"duplicate image_id {dup}", field="image_id")
-    return Connectivity(scan, tuple(ids), positions, included, unobstructed, heights)
+    return Connectivity(scan, tuple(ids), positions, included, unobstructed, heights, rotations)

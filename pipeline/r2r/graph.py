@@ -25,6 +25,7 @@ class NavGraph:
     neighbours: tuple[tuple[int, ...], ...]  # directed, as MatterSim sees them: own `unobstructed` list, file order
     excluded: frozenset[str] = field(default_factory=frozenset)  # viewpoints present in the file but not included
     heights: np.ndarray | None = None  # [N] camera height above floor
+    rotations: np.ndarray | None = None  # [N, 3, 3] camera-to-world rotations (MatterSim turns the skybox by them)
 
     @cached_property
     def index(self) -> dict[str, int]:
@@ -89,4 +90,5 @@ def build_graph(conn: Connectivity) -> NavGraph:
         neighbours=neighbours,
         excluded=frozenset(conn.image_ids[i] for i in range(len(conn.image_ids)) if not conn.included[i]),
         heights=conn.heights[keep],
+        rotations=None if conn.rotations is None else conn.rotations[keep],
     )

@@ -169,6 +169,12 @@ def _finalize(
     inputs[f"annotations/R2R_{cfg.split}.json"] = file_sha256(data.annotation_path(cfg.split))[:16]
     for scan in sorted({ep.scan for ep in data.episodes(cfg.split)}):
         inputs[f"connectivity/{scan}"] = file_sha256(data.connectivity_path(scan))[:16]
+    from pipeline.store.units import make_source
+
+    source = make_source(cfg.images, cfg.data_dir)
+    if hasattr(source, "input_sha256"):  # the files rendered from (mp3d: skyboxes), by path under the scans dir
+        read = source.input_sha256([(scan, vp) for scan, vp, _ in plan["views"]])
+        inputs.update({f"skybox/{name}": sha for name, sha in read.items()})
     manifest.update(
         splits=splits,
         inputs=dict(sorted(inputs.items())),

@@ -87,6 +87,38 @@ class RendererSource:
         return ViewBatch(np.stack(views), None)
 
 
+class SkyboxSource:
+    """Views rendered from the raw Matterport3D skyboxes (`--images mp3d:DIR`, DIR = `v1/scans`, zips or unzipped)
+    exactly as MatterSim draws them (`pipeline.mp3d`), at MatterSim's 640x480, VFOV 60 deg (DUET's and NavGPT-2's
+    feature extraction settings); the ViT's preprocessing resizes them as it does any image."""
+
+    kind = "mp3d"
+    PREFIX = "mp3d:"
+
+    def __init__(self, root: str | Path, data_dir: str | Path) -> None:
+        from pipeline.mp3d.render import Camera, SkyboxRenderer
+
+        self.root, self.data_dir = Path(root), Path(data_dir)
+        self.camera = Camera()
+        self._renderer = SkyboxRenderer(self.root, self.data_dir)
+
+    def fingerprint(self) -> str:
+        c = self.camera
+        return f"mp3d:{self.root.resolve()}:{c.width}x{c.height}:vfov{c.vfov_deg:g}"
+
+    def load(self, scan: str, viewpoint: str, view_indices: Sequence[int]) -> ViewBatch:
+        return ViewBatch(self._renderer.views(scan, viewpoint, _check_view_indices(view_indices), self.camera), None)
+
+    def input_sha256(self, keys: Sequence[tuple[str, str]]) -> dict[str, str]:
+        """sha256 (16 hex digits) of every skybox file the viewpoints `keys` (scan, viewpoint) are rendered from."""
+        from pipeline.mp3d.skybox import skybox_sha256
+
+        out: dict[str, str] = {}
+        for scan, viewpoint in sorted(set(keys)):
+            out.update(skybox_sha256(self.root, scan, viewpoint))
+        return out
+
+
 class ImageDirSource:
     """A folder of MatterSim views: `{root}/{scan}/{viewpoint}/{view_index:02d}.jpg|png` (36 per viewpoint)."""
 

@@ -40,13 +40,16 @@ class WorkerContext:
 
 
 def make_source(images: str, data_dir: str | Path):
-    """The image source named by `--images`: demo renderer, image dir, HDF5 or LMDB features."""
+    """The image source named by `--images`: demo renderer, Matterport3D skyboxes (`mp3d:DIR`), image dir, HDF5 or
+    LMDB features."""
     from pipeline.store import images as img
 
     if images == "demo":
         from pipeline.demo.render import DemoRenderer
 
         return img.RendererSource(DemoRenderer(Path(data_dir)).render)
+    if images.startswith(img.SkyboxSource.PREFIX):
+        return img.SkyboxSource(images[len(img.SkyboxSource.PREFIX) :], data_dir)
     path = Path(images)
     if path.suffix in (".h5", ".hdf5"):
         return img.HDF5FeatureSource(path)
@@ -54,7 +57,10 @@ def make_source(images: str, data_dir: str | Path):
         return img.LMDBFeatureSource(path)
     if path.is_dir():
         return img.ImageDirSource(path)
-    raise InputError(path, "expected 'demo', a directory of view images, an .h5/.hdf5 or an .lmdb feature file")
+    raise InputError(
+        path,
+        "expected 'demo', 'mp3d:' + a Matterport3D scans dir, a directory of view images, an .h5/.hdf5 or an .lmdb feature file",
+    )
 
 
 def source_fingerprint(images: str, data_dir: str | Path) -> dict:

@@ -1,0 +1,1 @@
+"""Matterport3D without the simulator: skyboxes and MatterSim-exact perspective views rendered in numpy."""
