@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 import pytest
-from conftest import LINE_EDGES, LINE_NODES, write_feature_world, write_scan
+from conftest import LINE_EDGES, LINE_NODES, write_feature_world, write_scan, write_skyboxes
 from typer.testing import CliRunner
 
 from cli import app
@@ -951,6 +951,175 @@ def _(root, bb):
     write_feature_world(root)
     path = _lmdb(root, b"\xc1\xc1 not msgpack")
     return _extract(root, bb, "feats.lmdb", "not msgpack", images=str(path), pending_ok=True)
+
+
+# ---------------------------------------------------------------- Matterport3D skyboxes (mp3d:DIR)
+
+
+def _mp3d(root: Path, layout: str = "small") -> tuple[Path, Path]:
+    """The feature world (scan 'zig', v0..v5) in root/data and random skyboxes of its viewpoints in root/scans."""
+    data = write_feature_world(root / "data")
+    write_skyboxes(root / "scans", "zig", [f"v{i}" for i in range(6)], face=8, layout=layout)
+    return data, root / "scans"
+
+
+def _sky(scans: Path, vp: str = "v0") -> Path:
+    return scans / "zig" / "matterport_skybox_images" / f"{vp}_skybox_small.jpg"
+
+
+def _truncate(path: Path) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+def _extract_mp3d(root: Path, bb: Path, data: Path, scans: Path, bad: str, keyword: str, pending_ok=True) -> Case:
+    store = root / "out" / "latents.zarr"
+    return _extract(data, bb, bad, keyword, images=f"mp3d:{scans}", store=store, pending_ok=pending_ok)
+
+
+@case("mp3d_scans_dir_missing")
+def _(root, bb):
+    data, _ = _mp3d(root)
+    return _extract_mp3d(root, bb, data, root / "nowhere", "nowhere", "scans folder not found", pending_ok=False)
+
+
+@case("mp3d_skybox_missing")
+def _(root, bb):
+    data, scans = _mp3d(root)
+    _sky(scans).unlink()
+    return _extract_mp3d(root, bb, data, scans, "v0_skybox_small.jpg", "no skybox of viewpoint v0")
+
+
+@case("mp3d_jpeg_truncated")
+def _(root, bb):
+    data, scans = _mp3d(root)
+    _truncate(_sky(scans))
+    return _extract_mp3d(root, bb, data, scans, "v0_skybox_small.jpg", "unreadable skybox JPEG")
+
+
+@case("mp3d_face_wrong_size")
+def _(root, bb):
+    from PIL import Image
+
+    data, scans = _mp3d(root)
+    Image.new("RGB", (40, 8)).save(_sky(scans))
+    return _extract_mp3d(root, bb, data, scans, "v0_skybox_small.jpg", "40x8, expected six square faces")
+
+
+@case("mp3d_zip_without_viewpoint")
+def _(root, bb):
+    import zipfile
+
+    data, scans = _mp3d(root, layout="zip")
+    path = scans / "zig" / "matterport_skybox_images.zip"
+    with zipfile.ZipFile(path) as zf:
+        keep = {n: zf.read(n) for n in zf.namelist() if "/v0_" not in n}
+    with zipfile.ZipFile(path, "w") as zf:
+        for n, b in keep.items():
+            zf.writestr(n, b)
+    return _extract_mp3d(root, bb, data, scans, "matterport_skybox_images.zip", "no skybox of viewpoint v0")
+
+
+@case("mp3d_scan_without_skyboxes")
+def _(root, bb):
+    data, scans = _mp3d(root)
+    shutil.rmtree(scans / "zig" / "matterport_skybox_images")
+    return _extract_mp3d(root, bb, data, scans, "scans/zig", "holds neither matterport_skybox_images/")
+
+
+def _render_views(root: Path, data: Path, scans: Path, bad: str, keyword: str, *extra: str, out=None) -> Case:
+    out = out or root / "out" / "views"
+    args = ["render-views", "--data-dir", str(data), "--images", f"mp3d:{scans}", "--scan", "zig", "--out", str(out)]
+    return Case([*args, "--size", "16x12", *extra], bad, keyword, out)
+
+
+@case("render_views_size_malformed")
+def _(root, bb):
+    return _render_views(root, *_mp3d(root), "--size", "expected WIDTHxHEIGHT", "--size", "640by480")
+
+
+@case("render_views_vfov_out_of_range")
+def _(root, bb):
+    return _render_views(root, *_mp3d(root), "--vfov-deg", r"in \(0, 180\) degrees", "--vfov-deg", "180")
+
+
+@case("render_views_format_unknown")
+def _(root, bb):
+    return _render_views(root, *_mp3d(root), "--format", "png, hdf5", "--format", "jpg")
+
+
+@case("render_views_images_not_mp3d")
+def _(root, bb):
+    data, _ = _mp3d(root)
+    return _render_views(root, data, Path("x"), "--images", "expected mp3d:DIR", "--images", "demo")
+
+
+@case("render_views_elevation_without_heading")
+def _(root, bb):
+    return _render_views(root, *_mp3d(root), "--elevation", "goes with --heading", "--elevation", "0.2")
+
+
+@case("render_views_unknown_viewpoint")
+def _(root, bb):
+    return _render_views(root, *_mp3d(root), "zig_connectivity.json", "no included viewpoint 'v9'", "--viewpoint", "v9")
+
+
+@case("render_views_skybox_missing")
+def _(root, bb):
+    data, scans = _mp3d(root)
+    _sky(scans, "v4").unlink()  # checked before the first view of v0 is drawn
+    return _render_views(root, data, scans, "v4_skybox_small.jpg", "no skybox of viewpoint v4")
+
+
+@case("render_views_jpeg_truncated")
+def _(root, bb):
+    data, scans = _mp3d(root)
+    _truncate(_sky(scans, "v3"))  # found while drawing: the views of v0..v2 never appear
+    return _render_views(root, data, scans, "v3_skybox_small.jpg", "unreadable skybox JPEG")
+
+
+@case("render_views_out_foreign_dir")
+def _(root, bb):
+    out = root / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    c = _render_views(root, *_mp3d(root), "mine", "without render_views.json", out=out)
+    return c._replace(output=out / "render_views.json")
+
+
+def _features(root: Path, bb: Path, data: Path, images: str, bad: str, keyword: str, fmt="duet-hdf5", out=None) -> Case:
+    out = out or root / "out" / "feats.h5"
+    args = ["extract-features", "--data-dir", str(data), "--images", images, "--backbone", str(bb)]
+    return Case([*args, "--format", fmt, "--out", str(out)], bad, keyword, out)
+
+
+@case("features_format_unknown")
+def _(root, bb):
+    data, scans = _mp3d(root)
+    return _features(root, bb, data, f"mp3d:{scans}", "--format", "duet-hdf5, navgpt2-lmdb", fmt="npy")
+
+
+@case("features_images_are_features")
+def _(root, bb):
+    data, _ = _mp3d(root)
+    return _features(root, bb, data, str(data / "feats.h5"), "--images", "holds features already")
+
+
+@case("features_jpeg_truncated")
+def _(root, bb):
+    data, scans = _mp3d(root)
+    _truncate(_sky(scans, "v1"))  # found after v0's features: no file appears
+    return _features(root, bb, data, f"mp3d:{scans}", "v1_skybox_small.jpg", "unreadable skybox JPEG")
+
+
+@case("features_lmdb_out_foreign_dir")
+def _(root, bb):
+    data, scans = _mp3d(root)
+    out = root / "mine.lmdb"
+    out.mkdir()
+    (out / "data.mdb").write_bytes(b"someone else's")
+    c = _features(root, bb, data, f"mp3d:{scans}", "mine.lmdb", "without navgpt2_features.json", "navgpt2-lmdb", out)
+    return c._replace(output=out / "navgpt2_features.json")
 
 
 # ---------------------------------------------------------------- the run

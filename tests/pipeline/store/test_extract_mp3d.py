@@ -5,9 +5,11 @@ from __future__ import annotations
 import hashlib
 
 import numpy as np
+import pytest
 from conftest import write_feature_world, write_skyboxes
 from PIL import Image
 
+from pipeline.common.errors import InputError
 from pipeline.r2r.candidates import viewpoint_candidates
 from pipeline.r2r.datadir import DataDir
 from pipeline.store.extract import ExtractConfig, run_extract
@@ -27,11 +29,21 @@ def test_mp3d_latents_equal_those_of_the_same_views_as_image_files(tmp_path, tin
         ix = sorted({c.view_index for c in viewpoint_candidates(graph, f"v{i}")})  # the views extract reads
         for k, img in zip(ix, source.load("zig", f"v{i}", ix).pixels, strict=True):
             Image.fromarray(img).save(views / "zig" / f"v{i}" / f"{k:02d}.png")
-    stores = {}
+    stores, cfgs = {}, {}
     for name, images in (("mp3d", f"mp3d:{scans}"), ("dir", str(views))):
         stores[name] = tmp_path / f"{name}.zarr"
-        cfg = ExtractConfig("val_seen", world, stores[name], backbone_path=tiny_backbone, images=images, dtype="fp32")
-        run_extract(cfg)
+        cfgs[name] = ExtractConfig(
+            "val_seen", world, stores[name], backbone_path=tiny_backbone, images=images, dtype="fp32"
+        )
+    # a truncated skybox stops the extraction with one InputError; once it is fixed, the same command resumes
+    sky = scans / "zig" / "matterport_skybox_images" / "v1_skybox_small.jpg"
+    good = sky.read_bytes()
+    sky.write_bytes(good[: len(good) // 2])
+    with pytest.raises(InputError, match="v1_skybox_small.jpg: unreadable skybox JPEG"):
+        run_extract(cfgs["mp3d"])
+    sky.write_bytes(good)
+    assert run_extract(cfgs["mp3d"]).resumed
+    run_extract(cfgs["dir"])
     a, b = LatentStore(stores["mp3d"]), LatentStore(stores["dir"])
     assert a.n_views == b.n_views > 0
     rows = list(range(a.n_views))
