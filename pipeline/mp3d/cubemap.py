@@ -64,10 +64,10 @@ def world_rays(
 ) -> np.ndarray:
     """[n, 3, H * W] float32 ray of every pixel of n views in MatterSim's world frame (View^-1 of the camera
     rays), components first: what views of one size and VFOV share, computed once per view set."""
-    cam = camera_rays(width, height, vfov_rad).reshape(-1, 3)
+    cam = camera_rays(width, height, vfov_rad).reshape(-1, 3).T.astype(np.float32)  # [3, H * W]
     out = np.empty((len(headings_rad), 3, width * height), np.float32)
     for k, (h, e) in enumerate(zip(headings_rad, elevations_rad, strict=True)):
-        out[k] = (cam @ view_rotation(float(h), float(e))).T  # row vectors: r V = V^T r
+        np.matmul(view_rotation(float(h), float(e)).T.astype(np.float32), cam, out=out[k])  # V^T r
     return out
 
 
@@ -82,8 +82,7 @@ def direction_rays(headings_rad: np.ndarray, elevations_rad: np.ndarray) -> np.n
 def cube_lookup(rays: np.ndarray, rotation: np.ndarray, face_size: int) -> Lookup:
     """Bilinear taps of world rays ([3, N] float32) in a skybox of 6 faces of `face_size` texels turned by the
     viewpoint's pose `rotation` (camera-to-world 3x3; a ray r reads the cube map at rotation^T r)."""
-    m = rotation.astype(np.float32)
-    rx, ry, rz = (m[0, k] * rays[0] + m[1, k] * rays[1] + m[2, k] * rays[2] for k in range(3))
+    rx, ry, rz = rotation.T.astype(np.float32) @ rays  # [3, N] skybox-frame rays (one float32 GEMM)
     ax, ay, az = np.abs(rx), np.abs(ry), np.abs(rz)
     is_x = (ax >= ay) & (ax >= az)  # major axis; ties: x, then y, then z
     is_y = ~is_x & (ay >= az)

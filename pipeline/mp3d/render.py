@@ -53,10 +53,21 @@ def discretized_rays(camera: Camera) -> np.ndarray:
     return cubemap.world_rays(angles[:, 0], angles[:, 1], camera.width, camera.height, camera.vfov_rad)
 
 
+CHUNK = 1 << 15  # rays per lookup-and-gather pass: its temporaries stay in the CPU caches
+
+
+def render_packed(texels: np.ndarray, face_size: int, rotation: np.ndarray, rays: np.ndarray) -> np.ndarray:
+    """[N, 3] uint8 colours of world rays [3, N] in packed skybox texels (`cubemap.pack_texels`) turned by
+    `rotation`, in chunks of `CHUNK` rays (the same bytes as one pass)."""
+    out = np.empty((rays.shape[1], 3), np.uint8)
+    for a in range(0, rays.shape[1], CHUNK):
+        out[a : a + CHUNK] = cubemap.sample(texels, cubemap.cube_lookup(rays[:, a : a + CHUNK], rotation, face_size))
+    return out
+
+
 def render_rays(skybox: np.ndarray, rotation: np.ndarray, rays: np.ndarray) -> np.ndarray:
     """[N, 3] uint8 colours of world rays [3, N] in a skybox image [S, 6 S, 3] turned by `rotation`."""
-    lookup = cubemap.cube_lookup(rays, rotation, skybox.shape[0])
-    return cubemap.sample(cubemap.pack_texels(skybox), lookup)
+    return render_packed(cubemap.pack_texels(skybox), skybox.shape[0], rotation, rays)
 
 
 def render_views(skybox: np.ndarray, rotation: np.ndarray, rays: np.ndarray, camera: Camera) -> np.ndarray:
@@ -64,7 +75,7 @@ def render_views(skybox: np.ndarray, rotation: np.ndarray, rays: np.ndarray, cam
     texels = cubemap.pack_texels(skybox)
     out = np.empty((len(rays), camera.height, camera.width, 3), np.uint8)
     for k, r in enumerate(rays):
-        out[k] = cubemap.sample(texels, cubemap.cube_lookup(r, rotation, skybox.shape[0])).reshape(out.shape[1:])
+        out[k] = render_packed(texels, skybox.shape[0], rotation, r).reshape(out.shape[1:])
     return out
 
 
