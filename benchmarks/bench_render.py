@@ -64,6 +64,7 @@ def throughput(repeat: int) -> None:
         t_rays = time.perf_counter() - t0
         t_dec = t_look = t_gather = 0.0
         n = 0
+        cpu0 = time.process_time()
         for _ in range(repeat):
             for scan, vp in keys:
                 t0 = time.perf_counter()
@@ -86,8 +87,10 @@ def throughput(repeat: int) -> None:
                 t_dec, t_look, t_gather, n = t_dec + t1 - t0, t_look + t2 - t1, t_gather + t3 - t2, n + 1
                 assert len(views) == 36
         total = (t_dec + t_look + t_gather) / n
+        cpu = (time.process_time() - cpu0) / n  # CPU seconds per viewpoint: what a core would take unshared
         print(
-            f"{w}x{h}: {1 / total:.2f} viewpoints/s ({36 / total:.0f} views/s) over {n} viewpoint renders; per "
+            f"{w}x{h}: {1 / total:.2f} viewpoints/s ({36 / total:.0f} views/s) over {n} viewpoint renders, "
+            f"{cpu:.2f} CPU s per viewpoint ({1 / cpu:.2f} viewpoints/s per busy core); per "
             f"viewpoint {1e3 * total:.0f} ms = decode {1e3 * t_dec / n:.0f} + lookup {1e3 * t_look / n:.0f} + "
             f"gather {1e3 * t_gather / n:.0f} ms; rays once {1e3 * t_rays:.0f} ms; {machine()}"
         )
