@@ -40,7 +40,7 @@ class ReasonConfig:
     data_dir: Path  # R2R-layout data dir
     backbone: str | None = None  # VLM preset; None = the store's backbone
     backbone_path: Path | None = None  # local HF dir of the backbone
-    images: str = "demo"  # image source for the candidate views: "demo" | view-image dir | .h5 | .lmdb
+    images: str = "demo"  # image source for the candidate views: "demo" | "mp3d:DIR" | view-image dir | .h5 | .lmdb
     num_beams: int = 5  # beam width (official generation default)
     repetition_penalty: float = 1.5  # official generation default
     max_new_tokens: int = 256  # official generation default

@@ -59,7 +59,7 @@ class ExtractConfig:
     store: Path  # zarr store to create or extend
     backbone: str = "tiny"  # preset name from manifests/backbones.json
     backbone_path: Path | None = None  # local HF directory of a real backbone (else the HF cache, offline)
-    images: str = "demo"  # "demo" (render the demo world) | image dir | features .h5/.hdf5 | features .lmdb
+    images: str = "demo"  # "demo" (render the demo world) | "mp3d:" + Matterport3D scans dir | image dir | .h5 | .lmdb
     workers: int = 0  # 0: this process; N: a dask LocalCluster of N single-thread workers
     scheduler: str | None = None  # address of an existing dask scheduler (multi-GPU, multi-node)
     device: str = "cpu"  # "cpu" | "cuda"
