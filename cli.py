@@ -95,6 +95,7 @@ def render_views(
     size: Annotated[str, opt("WIDTHxHEIGHT")] = "640x480",
     vfov_deg: Annotated[float, opt("vertical field of view, degrees")] = 60.0,
     format: Annotated[str, opt("png | hdf5")] = "png",
+    panorama: Annotated[bool, opt("an equirectangular panorama centred at --heading instead (--size W x W/2)")] = False,
 ) -> None:
     """Render MatterSim-exact views of a scan's viewpoints from the Matterport3D skyboxes (no simulator)."""
     from pipeline.mp3d.render import Camera
@@ -104,7 +105,16 @@ def render_views(
         raise InputError("--elevation", "goes with --heading (without it, the 36 discretised views are written)")
     w, h = parse_size(size)
     cfg = RenderViewsConfig(
-        data_dir, images, scan, out, tuple(viewpoint or ()), heading, elevation or 0.0, Camera(w, h, vfov_deg), format
+        data_dir,
+        images,
+        scan,
+        out,
+        tuple(viewpoint or ()),
+        heading,
+        elevation or 0.0,
+        Camera(w, h, vfov_deg),
+        format,
+        panorama,
     )
     typer.echo(render_views_job(cfg))
 

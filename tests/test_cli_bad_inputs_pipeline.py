@@ -1043,6 +1043,11 @@ def _(root, bb):
     return _render_views(root, *_mp3d(root), "--vfov-deg", r"in \(0, 180\) degrees", "--vfov-deg", "180")
 
 
+@case("render_views_panorama_not_two_to_one")
+def _(root, bb):
+    return _render_views(root, *_mp3d(root), "--size", "twice as wide as high", "--panorama")
+
+
 @case("render_views_format_unknown")
 def _(root, bb):
     return _render_views(root, *_mp3d(root), "--format", "png, hdf5", "--format", "jpg")

@@ -3,7 +3,9 @@ for other tools.
 
 Without a heading, the 36 discretised views of each viewpoint (DUET's view index order) as
 `{scan}_{viewpoint}_{index}.png`; with one, the single view at that heading and elevation as
-`{scan}_{viewpoint}_h{heading:.4f}_e{elevation:.4f}.png` (the names of MatterSim's reference renders). PNGs are
+`{scan}_{viewpoint}_h{heading:.4f}_e{elevation:.4f}.png` (the names of MatterSim's reference renders); with
+`--panorama`, an equirectangular panorama centred at the heading (default 0) as
+`{scan}_{viewpoint}_pano_h{heading:.4f}.png` (the picture the paper's reasoning-data pipeline shows GPT-4V). PNGs are
 RGB and go into the `--out` directory beside `render_views.json` (the settings and the sha256 of every skybox file
 read), written whole and swapped in atomically; `--format hdf5` writes one HDF5 file instead, a uint8 dataset
 [n_views, H, W, 3] per viewpoint named `{scan}_{viewpoint}` (or the single view's PNG stem), with the camera in its
@@ -45,6 +47,7 @@ class RenderViewsConfig:
     elevation_rad: float = 0.0  # with heading_rad
     camera: Camera = Camera()  # size and VFOV (MatterSim / DUET: 640x480, 60 deg)
     format: str = "png"  # png | hdf5
+    panorama: bool = False  # instead: an equirectangular panorama (size W x W/2) centred at heading_rad (or 0)
 
     def __post_init__(self) -> None:
         if self.format not in FORMATS:
@@ -57,6 +60,14 @@ class RenderViewsConfig:
                 raise InputError(f"--{name.removesuffix('_rad')}", f"expected a finite angle in radians, got {v}")
         if self.heading_rad is not None:
             object.__setattr__(self, "heading_rad", float(self.heading_rad) % (2 * np.pi))
+        if self.panorama:
+            c = self.camera
+            if c.width % 2 or c.height != c.width // 2:
+                raise InputError(
+                    "--size", f"a panorama is twice as wide as high (e.g. 2048x1024), got {c.width}x{c.height}"
+                )
+            if self.elevation_rad:
+                raise InputError("--elevation", "a panorama spans every elevation; give only --heading, its centre")
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -69,6 +80,8 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def view_names(scan: str, viewpoint: str, cfg: RenderViewsConfig) -> list[str]:
     """The file stems of one viewpoint's views, in render order."""
+    if cfg.panorama:
+        return [f"{scan}_{viewpoint}_pano_h{cfg.heading_rad or 0.0:.4f}"]
     if cfg.heading_rad is None:
         return [f"{scan}_{viewpoint}_{ix}" for ix in range(N_VIEWS)]
     return [f"{scan}_{viewpoint}_h{cfg.heading_rad:.4f}_e{cfg.elevation_rad:.4f}"]
@@ -88,6 +101,8 @@ def _plan(cfg: RenderViewsConfig) -> tuple[SkyboxRenderer, list[str]]:
 
 
 def _render(renderer: SkyboxRenderer, cfg: RenderViewsConfig, vp: str) -> np.ndarray:
+    if cfg.panorama:
+        return renderer.panorama(cfg.scan, vp, cfg.heading_rad or 0.0, cfg.camera.width)[None]
     if cfg.heading_rad is None:
         return renderer.views(cfg.scan, vp, range(N_VIEWS), cfg.camera)
     return renderer.view(cfg.scan, vp, cfg.heading_rad, cfg.elevation_rad, cfg.camera)[None]
@@ -103,6 +118,7 @@ def _manifest(cfg: RenderViewsConfig, renderer: SkyboxRenderer, viewpoints: list
         "images": cfg.images,
         "scan": cfg.scan,
         "camera": {"width": c.width, "height": c.height, "vfov_deg": c.vfov_deg},
+        "panorama": cfg.panorama,
         "heading_rad": cfg.heading_rad,
         "elevation_rad": cfg.elevation_rad if cfg.heading_rad is not None else None,
         "channel_order": "RGB",
@@ -157,7 +173,8 @@ def _write_hdf5(cfg: RenderViewsConfig, renderer: SkyboxRenderer, viewpoints: li
         with h5py.File(tmp, "w") as f:
             for vp in viewpoints:
                 views = _render(renderer, cfg, vp)
-                key = f"{cfg.scan}_{vp}" if cfg.heading_rad is None else view_names(cfg.scan, vp, cfg)[0]
+                one = cfg.heading_rad is not None or cfg.panorama
+                key = view_names(cfg.scan, vp, cfg)[0] if one else f"{cfg.scan}_{vp}"
                 d = f.create_dataset(key, data=views, dtype=np.uint8)  # [n, H, W, 3] RGB
                 d.attrs.update(scanId=cfg.scan, viewpointId=vp, image_w=cfg.camera.width, image_h=cfg.camera.height)
                 d.attrs["vfov"] = cfg.camera.vfov_deg

@@ -77,3 +77,10 @@ def test_a_second_run_replaces_its_own_output(world):
     assert _run(*_world(world), "--viewpoint", "a", "--out", str(out), "--size", "8x8").exit_code == 0
     assert _run(*_world(world), "--viewpoint", "c", "--out", str(out), "--size", "8x8").exit_code == 0
     assert sorted(p.name for p in out.glob("*_0.png")) == ["line_c_0.png"]
+
+
+def test_panorama_is_the_renderers(world):
+    out = world / "views"
+    assert _run(*_world(world), "--viewpoint", "a", "--out", str(out), "--size", "32x16", "--panorama").exit_code == 0
+    want = SkyboxRenderer(world / "scans", world / "data").panorama("line", "a", 0.0, 32)
+    assert np.array_equal(np.asarray(Image.open(out / "line_a_pano_h0.0000.png")), want)
