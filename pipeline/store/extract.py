@@ -60,7 +60,7 @@ class ExtractConfig:
     store: Path  # zarr store to create or extend
     backbone: str = DEFAULT_BACKBONE  # preset name from manifests/backbones.json, or a backbone dir
     backbone_path: Path | None = None  # local HF directory of a real backbone (else the HF cache, offline)
-    images: str = "demo"  # "demo" (render the demo world) | image dir | features .h5/.hdf5 | features .lmdb
+    images: str = "demo"  # "demo" (render the demo world) | "mp3d:" + Matterport3D scans dir | image dir | .h5 | .lmdb
     workers: int = 0  # 0: this process; N: a dask LocalCluster of N single-thread workers
     scheduler: str | None = None  # address of an existing dask scheduler (multi-GPU, multi-node)
     device: str = "cpu"  # "cpu" | "cuda"
@@ -171,6 +171,12 @@ def _finalize(
     inputs[f"annotations/R2R_{cfg.split}.json"] = file_sha256(data.annotation_path(cfg.split))[:16]
     for scan in sorted({ep.scan for ep in data.episodes(cfg.split)}):
         inputs[f"connectivity/{scan}"] = file_sha256(data.connectivity_path(scan))[:16]
+    from pipeline.store.units import make_source
+
+    source = make_source(cfg.images, cfg.data_dir)
+    if hasattr(source, "input_sha256"):  # the files rendered from (mp3d: skyboxes), by path under the scans dir
+        read = source.input_sha256([(scan, vp) for scan, vp, _ in plan["views"]])
+        inputs.update({f"skybox/{name}": sha for name, sha in read.items()})
     manifest.update(
         splits=splits,
         inputs=dict(sorted(inputs.items())),
