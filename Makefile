@@ -8,7 +8,7 @@ DEMO    ?= demo
 # x86-64 machine; NUMERICS=native trades that for the machine's fastest kernels
 NUMERICS ?= reproducible
 
-.PHONY: setup demo test test-all lint format docs bench clean
+.PHONY: setup demo test test-all lint format docs bench browser clean
 
 $(BIN)/navgpt2: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -41,6 +41,12 @@ docs: setup
 bench: setup
 	$(BIN)/python benchmarks/bench_policy.py
 	$(BIN)/python benchmarks/bench_extract.py
+
+# optional: Debian's chromium, for the gallery's browser test (tests/pipeline/gallery/test_browser.py skips loudly
+# without it; CI does not need it)
+SUDO    ?= $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+browser:
+	command -v chromium >/dev/null || ($(SUDO) apt-get update && $(SUDO) apt-get install -y chromium)
 
 clean:
 	rm -rf $(DEMO) runs

@@ -136,6 +136,24 @@ def evaluate(
 
 
 @command()
+def visualize(
+    predictions: Annotated[
+        list[Path], opt("predictions JSON, any layout evaluate reads (repeatable: agents A, B, ...)")
+    ],
+    out: Annotated[Path, opt("gallery dir to write (index.html, episodes/*.png)")],
+    split: Annotated[str, opt("split the files predict")] = "val_unseen",
+    data_dir: DataDir = DEMO_DIR,
+    limit: Annotated[int, opt("the first N episodes every file predicts (0 = all)")] = 0,
+    views: Annotated[str | None, opt("per-step view thumbnails from 'demo' or a view-image dir")] = None,
+) -> None:
+    """Top-down pictures of every episode's routes per floor, and an HTML gallery to filter and sort them."""
+    from pipeline.gallery.job import VisualizeConfig
+    from pipeline.gallery.job import visualize as run
+
+    typer.echo(run(VisualizeConfig(tuple(predictions), split, data_dir, out, limit, views)))
+
+
+@command()
 def reason(
     episode: Annotated[list[str] | None, opt("instr_id to explain (repeatable)")] = None,
     split: Annotated[str | None, opt("or: every episode of a split (see --limit)")] = None,

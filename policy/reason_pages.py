@@ -6,71 +6,25 @@ from __future__ import annotations
 
 import base64
 import html
-import io
 import json
 import math
 import re
 from collections import Counter
 from pathlib import Path
 
-import numpy as np
-
 from pipeline.common.filenames import safe_stem
 from pipeline.common.jsonio import atomic_write_bytes
+from pipeline.gallery.views import png_data_uri
 from pipeline.r2r.datadir import DataDir
 from policy.reason import AGREEMENTS, ReasonReport, StepRecord
 
 
-def _png_b64(img: np.ndarray, width: int = 160) -> str:
-    from PIL import Image
+def _map_png(path: Path, data: DataDir, ep, pred: list[str], metrics: dict, painter) -> None:
+    """The episode's top-down picture (`pipeline.gallery.maps`), the policy as its one agent."""
+    from pipeline.gallery.episodes import episode_view
 
-    im = Image.fromarray(img)
-    im = im.resize((width, max(1, round(im.height * width / im.width))))
-    buf = io.BytesIO()
-    im.save(buf, format="PNG")
-    return base64.b64encode(buf.getvalue()).decode()
-
-
-def _map_png(path: Path, data: DataDir, ep, pred: list[str]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    g = data.graph(ep.scan)
-    xy = g.positions[:, :2]
-    fig, ax = plt.subplots(figsize=(7, 6), dpi=110)
-    for a, b in g.nx_graph.edges:
-        pa, pb = xy[a], xy[b]  # nx_graph nodes are viewpoint indices
-        ax.plot([pa[0], pb[0]], [pa[1], pb[1]], color="0.85", lw=0.8, zorder=1)
-    ax.scatter(xy[:, 0], xy[:, 1], s=8, c=g.positions[:, 2], cmap="viridis", zorder=2)
-    for seq, color, lab in ((ep.path, "tab:green", "ground truth"), (pred, "tab:red", "policy")):
-        if seq:
-            pts = np.array([xy[g.index[v]] for v in seq])
-            ax.plot(
-                pts[:, 0],
-                pts[:, 1],
-                color=color,
-                lw=2.2 if color == "tab:green" else 1.6,
-                alpha=0.8,
-                label=lab,
-                zorder=3,
-            )
-    for i, v in enumerate(dict.fromkeys(pred)):
-        p = xy[g.index[v]]
-        ax.annotate(str(i), p, textcoords="offset points", xytext=(4, 4), fontsize=8, color="tab:red")
-    s, goal = xy[g.index[ep.start]], xy[g.index[ep.path[-1]]]
-    ax.scatter([s[0]], [s[1]], marker="*", s=220, c="gold", edgecolors="k", zorder=4, label="start")
-    ax.scatter(
-        [goal[0]], [goal[1]], marker="o", s=140, facecolors="none", edgecolors="tab:green", lw=2, zorder=4, label="goal"
-    )
-    ax.set_aspect("equal")
-    ax.legend(loc="best", fontsize=8)
-    ax.set_title(f"{ep.instr_id} ({ep.scan})", fontsize=10)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    view = episode_view(ep, ["policy"], [pred], [metrics])
+    atomic_write_bytes(path, painter.png(view, data.graph(ep.scan)))
 
 
 def _clauses(instruction: str) -> list[str]:
@@ -93,11 +47,14 @@ def write_outputs(out: Path, rep: ReasonReport, chosen_eps, preds, data: DataDir
     }
     files.append(out / "summary.json")
     atomic_write_bytes(files[-1], (json.dumps(summary, indent=2) + "\n").encode())
+    from pipeline.gallery.maps import MapPainter
+
     pred_of = {p["instr_id"]: [v for v, _, _ in p["trajectory"]] for p in preds}
+    painter = MapPainter()
     for _, ep in chosen_eps[:20]:  # pages for the first 20 episodes (a split run writes the JSONL for all)
         stem = safe_stem(ep.instr_id)
         png = out / f"{stem}_map.png"
-        _map_png(png, data, ep, pred_of[ep.instr_id])
+        _map_png(png, data, ep, pred_of[ep.instr_id], rep.metrics.get(ep.instr_id, {}), painter)
         page = out / f"{stem}.html"
         atomic_write_bytes(
             page,
@@ -130,7 +87,7 @@ def _page(ep, steps: list[StepRecord], png: Path, source, metrics: dict) -> str:
         for c in s.candidates:
             cls = "c chosen" if s.action == f"candidate {c['index']}" else "c"
             img = (
-                f"<img src='data:image/png;base64,{_png_b64(batch.pixels[ix.index(c['view_index'])])}'>"
+                f"<img src='{png_data_uri(batch.pixels[ix.index(c['view_index'])])}'>"
                 if batch.pixels is not None
                 else "<div>(features only)</div>"
             )

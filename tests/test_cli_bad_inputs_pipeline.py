@@ -953,6 +953,91 @@ def _(root, bb):
     return _extract(root, bb, "feats.lmdb", "not msgpack", images=str(path), pending_ok=True)
 
 
+# ---------------------------------------------------------------- the gallery (navgpt2 visualize)
+
+
+def _visualize(root: Path, bad: str, keyword: str, preds=(GT,), extra=(), out: Path | None = None, data=None) -> Case:
+    data = data or _line(root)
+    files = []
+    for k, p in enumerate(preds):
+        files += ["--predictions", str(p if isinstance(p, Path) else _dump(root / "preds" / f"p{k}.json", p))]
+    out = out or root / "gallery"
+    args = ["visualize", *files, "--split", "val", "--data-dir", str(data), "--out", str(out), *extra]
+    return Case(args, bad, keyword, out if not out.exists() else out / "index.html")
+
+
+@case("visualize_out_foreign_dir")
+def _(root, bb):
+    (root / "mine").mkdir()
+    (root / "mine" / "notes.txt").write_text("keep")
+    return _visualize(root, "mine", "non-empty directory without gallery.json", out=root / "mine")
+
+
+@case("visualize_out_inside_data_dir")
+def _(root, bb):
+    return _visualize(root, "gallery", "overlaps the input", out=root / "data" / "gallery")
+
+
+@case("visualize_out_is_a_file")
+def _(root, bb):
+    (root / "gallery").write_text("a file")
+    return _visualize(root, "gallery", "not a directory", out=root / "gallery")
+
+
+@case("visualize_same_file_twice")
+def _(root, bb):
+    p = _dump(root / "preds" / "p.json", GT)
+    return _visualize(root, "p.json", "given twice", preds=(p, p))
+
+
+@case("visualize_too_many_files")
+def _(root, bb):
+    return _visualize(root, "--predictions", "at most 6 files", preds=[GT] * 7)
+
+
+@case("visualize_no_common_episode")
+def _(root, bb):
+    return _visualize(root, "p0.json", "predicted by every --predictions file", preds=(GT[:1], GT[2:]))
+
+
+@case("visualize_split_without_ground_truth")
+def _(root, bb):
+    data = _line(root)
+    _dump(data / "annotations" / "R2R_val.json", [{**e, "path": e["path"][:1]} for e in EPISODES])
+    starts = [{"instr_id": g["instr_id"], "trajectory": g["trajectory"][:1]} for g in GT]
+    return _visualize(root, "R2R_val.json", "cannot be visualized", preds=(starts,), data=data)
+
+
+@case("visualize_prediction_not_an_edge")
+def _(root, bb):
+    bad = [GT[0] | {"trajectory": ["a", "d"]}, *GT[1:]]
+    return _visualize(root, "p1.json", "is not an edge", preds=(GT, bad))
+
+
+@case("visualize_limit_negative")
+def _(root, bb):
+    return _visualize(root, "--limit", "expected an int >= 0", extra=("--limit", "-1"))
+
+
+@case("visualize_views_features_only")
+def _(root, bb):
+    import h5py
+
+    with h5py.File(root / "feats.h5", "w") as f:
+        f["line_a"] = np.zeros((36, 257, 8), np.float16)
+    return _visualize(root, "--views", "holds ViT features, not images", extra=("--views", str(root / "feats.h5")))
+
+
+@case("visualize_views_not_a_source")
+def _(root, bb):
+    return _visualize(
+        root,
+        "no_such_views",
+        "expected 'demo', a directory of view images",
+        extra=("--views", str(root / "no_such_views")),
+    )
+
+
 # ---------------------------------------------------------------- the run
 
 
