@@ -33,7 +33,8 @@ table{border-collapse:collapse;font-size:.85em}
 td,th{padding:1px 8px;text-align:right;white-space:nowrap}
 td:first-child,th:first-child,td:last-child{text-align:left}
 .ok{color:#0072B2;font-weight:bold}.no{color:#D55E00;font-weight:bold}
-.views img{width:160px;margin:2px}
+.views{display:flex;flex-wrap:wrap}.views figure{margin:2px;font-size:.8em;text-align:center}
+.views img{width:160px}
 """
 
 _SCRIPT = """
@@ -171,7 +172,8 @@ def steps_page(view: EpisodeView, picture: str, strips: Sequence[tuple[str, Sequ
     rows = []
     for name, thumbs in strips:
         imgs = "".join(
-            f"<img src='{uri}' title='step {k}: {html.escape(vp)}' alt='step {k}'>"
+            f"<figure><img src='{uri}' title='{html.escape(vp)}' alt='step {k}'><figcaption>"
+            f"{'at the start' if k == 0 else f'after move {k}'}</figcaption></figure>"
             for k, (vp, uri) in enumerate(thumbs)
         )
         rows.append(f"<h3>{html.escape(name)}</h3><div class='views'>{imgs}</div>")

@@ -106,7 +106,8 @@ def visualize(cfg: VisualizeConfig, echo=print) -> str:
     replace_dir(cfg.out, lambda tmp: _write(tmp, cfg, data, views, labels, aggregates, step_views), MARKER)
     dt = time.perf_counter() - t0
     return (
-        f"{len(views)} episodes of {cfg.split}, {len(labels)} agents: {cfg.out / 'index.html'} "
+        f"{len(views)} episodes of {cfg.split}, {len(labels)} agent{'s' if len(labels) > 1 else ''}: "
+        f"{cfg.out / 'index.html'} "
         f"({dt:.1f} s, {len(views) / dt:.1f} episodes/s)"
     )
 

@@ -28,7 +28,14 @@ from pipeline.r2r.metrics import SUCCESS_M
 
 PANEL_IN = 4.6  # inches per floor panel
 TEXT_IN = 3.8  # inches of the instruction and legend column
-HEIGHT_IN = 4.8
+HEIGHT_IN = 4.8  # picture height for up to two agents
+AGENT_IN = 0.5  # more height per agent past two (each takes three lines of the key)
+
+
+def picture_height_in(n_agents: int) -> float:
+    return HEIGHT_IN + AGENT_IN * max(0, n_agents - 2)
+
+
 ZOOM_PAD_M = 3.5  # metres shown around the routes of an episode
 ZOOM_MIN_M = 12.0  # the least width and height a panel shows (metres)
 SHIFT_PT = 2.2  # points between neighbouring agents' routes
@@ -81,13 +88,15 @@ class _Canvas:
     """One figure: a panel per floor with the graph drawn, and the text column; `scratch` holds the artists of
     the episode being drawn."""
 
-    def __init__(self, graph: NavGraph, levels: np.ndarray, floor: np.ndarray, floors: tuple[int, ...], dpi: int):
+    def __init__(
+        self, graph: NavGraph, levels: np.ndarray, floor: np.ndarray, floors: tuple[int, ...], dpi: int, height: float
+    ):
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.collections import LineCollection
         from matplotlib.figure import Figure
 
         n = len(floors)
-        self.fig = Figure(figsize=(PANEL_IN * n + TEXT_IN, HEIGHT_IN), dpi=dpi)
+        self.fig = Figure(figsize=(PANEL_IN * n + TEXT_IN, height), dpi=dpi)
         self.agg = FigureCanvasAgg(self.fig)
         grid = self.fig.add_gridspec(1, n + 1, width_ratios=[PANEL_IN] * n + [TEXT_IN], wspace=0.06)
         self.fig.subplots_adjust(left=0.01, right=0.99, top=0.94, bottom=0.01)
@@ -110,7 +119,7 @@ class _Canvas:
             ax.set_title(f"{name} (floor at z = {round(float(levels[f]), 1) + 0.0:+.1f} m)", fontsize=8)
             self.panels[f] = ax
         box = self.panels[floors[0]].get_position(original=True)
-        self.box_aspect = (box.height * HEIGHT_IN) / (box.width * (PANEL_IN * n + TEXT_IN))
+        self.box_aspect = (box.height * height) / (box.width * (PANEL_IN * n + TEXT_IN))
         self.text_ax = self.fig.add_subplot(grid[0, n])
         self.text_ax.set_axis_off()
         self.scratch: list = []
@@ -149,13 +158,13 @@ class MapPainter:
             self._floors[graph.scan] = floor_of(graph)
         return self._floors[graph.scan]
 
-    def _canvas(self, graph: NavGraph, floors: tuple[int, ...]) -> _Canvas:
-        key = (graph.scan, floors)
+    def _canvas(self, graph: NavGraph, floors: tuple[int, ...], n_agents: int) -> _Canvas:
+        key = (graph.scan, floors, n_agents)
         if key in self._canvases:
             self._canvases.move_to_end(key)
             return self._canvases[key]
         levels, floor = self.floors(graph)
-        canvas = self._canvases[key] = _Canvas(graph, levels, floor, floors, self.dpi)
+        canvas = self._canvases[key] = _Canvas(graph, levels, floor, floors, self.dpi, picture_height_in(n_agents))
         while len(self._canvases) > self.cache:  # cache=0: a new figure per picture
             self._canvases.popitem(last=False)
         return canvas
@@ -163,7 +172,7 @@ class MapPainter:
     def png(self, view: EpisodeView, graph: NavGraph) -> bytes:
         """The episode's picture as PNG bytes."""
         _, floor = self.floors(graph)
-        canvas = self._canvas(graph, floors_touched(view, graph, floor))
+        canvas = self._canvas(graph, floors_touched(view, graph, floor), len(view.agents))
         try:
             _draw_routes(canvas, view, graph, floor)
             texts = _draw_key(canvas, view)

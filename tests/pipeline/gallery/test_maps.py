@@ -64,4 +64,4 @@ def test_the_figure_cache_is_bounded(house):
     painter = MapPainter(dpi=30, cache=1)
     painter.png(views["1_0"], g)
     painter.png(views["2_0"], g)  # another set of floors: a second figure, the first one dropped
-    assert list(painter._canvases) == [("house", (0,))]
+    assert list(painter._canvases) == [("house", (0,), 2)]
