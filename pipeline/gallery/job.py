@@ -38,7 +38,6 @@ class VisualizeConfig:
     out: Path  # gallery directory to write
     limit: int = 0  # the first N episodes every file predicts (0 = all)
     views: str | None = None  # per-step thumbnails from this image source ('demo', a view-image dir), or none
-    dpi: int = 100  # picture resolution
 
     def __post_init__(self) -> None:
         if not self.predictions:
@@ -54,7 +53,6 @@ class VisualizeConfig:
                 raise InputError(p, "is given twice as --predictions; give each file once")
             seen[key] = p
         check_int(self.limit, "--limit", "limit", 0)
-        check_int(self.dpi, "--dpi", "dpi", 20)
 
 
 def _sha256(path: Path) -> str:
@@ -87,7 +85,7 @@ def load_views(cfg: VisualizeConfig, data: DataDir) -> tuple[list[EpisodeView], 
     return views, labels, [rep.metrics for rep in reports]
 
 
-def visualize(cfg: VisualizeConfig, echo=print) -> str:
+def visualize(cfg: VisualizeConfig) -> str:
     """Write the gallery; returns a one-paragraph summary (episodes, pictures per second, the index path)."""
     from pipeline.vlm.backbone_dir import check_out_dir, replace_dir
 
@@ -118,7 +116,7 @@ def _write(tmp: Path, cfg, data: DataDir, views, labels, aggregates, step_views)
     from pipeline.gallery.html import index_page, steps_page
     from pipeline.gallery.maps import MapPainter
 
-    painter = MapPainter(dpi=cfg.dpi)
+    painter = MapPainter()
     stems = [safe_stem(v.instr_id) for v in views]
     pictures = [f"episodes/{s}.png" for s in stems]
     pages: list[str | None] = [None] * len(views)
