@@ -115,8 +115,17 @@ def evaluate(
     blind: Annotated[bool | None, opt("zero view latents (default: as trained)", "--blind/--no-blind")] = None,
     output: Annotated[Path | None, opt("metrics JSON to write (with --checkpoint: predictions beside it)")] = None,
     allow_partial: Annotated[bool, opt("score the episodes present, report the missing")] = False,
+    check_submission: Annotated[Path | None, opt("leaderboard file: list its faults on --split, no scoring")] = None,
 ) -> None:
-    """Score a predictions file, or roll out a trained policy (--checkpoint), on a split."""
+    """Score a predictions file, or roll out a trained policy (--checkpoint), on a split; or check a submission."""
+    if check_submission is not None:
+        from pipeline.r2r.submission import check_submission_job
+
+        given = {"--predictions": predictions, "--checkpoint": checkpoint, "--output": output, "--blind": blind}
+        if bad := next((k for k, v in given.items() if v is not None), "--allow-partial" if allow_partial else None):
+            raise InputError(bad, "does not go with --check-submission (it checks the file, it scores nothing)")
+        typer.echo(check_submission_job(check_submission, data_dir, split, echo=typer.echo))
+        return
     if (predictions is None) == (checkpoint is None):
         raise InputError("--predictions/--checkpoint", "give exactly one of a predictions file or a checkpoint")
     if checkpoint is not None:
@@ -133,6 +142,23 @@ def evaluate(
             raise InputError("--blind", "goes with --checkpoint (a predictions file is scored as it is)")
 
         typer.echo(evaluate_predictions_job(predictions, data_dir, split, output=output, allow_partial=allow_partial))
+
+
+@command()
+def compare(
+    sources: Annotated[list[Path], typer.Argument(help="predictions files or run dirs (a dir of runs: one group)")],
+    split: Annotated[str, opt("split to compare on")] = "val_unseen",
+    data_dir: DataDir = DEMO_DIR,
+    out: Annotated[Path | None, opt("write compare.json and compare.csv into this directory")] = None,
+    resamples: Annotated[int, opt("bootstrap resamples (and random permutations)")] = 10_000,
+    seed: Annotated[int, opt("resampling seed (same seed, same numbers)")] = 0,
+    select_split: Annotated[str, opt("split that picks the evaluation in the selection-bias lines")] = "val_seen",
+) -> None:
+    """Compare agents on a split: path-cluster bootstrap CIs, paired differences vs the first, permutation p."""
+    from policy.compare import CompareConfig, run_compare
+
+    cfg = CompareConfig(tuple(sources), split, data_dir, out, resamples, seed, select_split=select_split)
+    typer.echo(run_compare(cfg))
 
 
 @command()

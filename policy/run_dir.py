@@ -26,8 +26,9 @@ from pipeline.store.lock import LOCK_FILE, store_lock
 from policy.checkpoint import LAST, OPT, check_store, load_training_state, policy_tensors, read_weights
 from policy.config import TrainConfig
 from policy.model import GASAPolicy
+from policy.run_history import METRICS_FILE
 
-METRICS_FILE, CURVE_FILE = "metrics.jsonl", "learning_curve.png"
+CURVE_FILE = "learning_curve.png"
 
 
 def write_curve(run_dir: Path) -> None:

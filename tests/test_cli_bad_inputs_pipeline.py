@@ -500,6 +500,146 @@ def _(root, bb):
     return _candidates(root, data, "line_connectivity.json", "found a FIFO")
 
 
+# ---------------------------------------------------------------- submissions (navgpt2 evaluate --check-submission)
+
+
+def _submission(root: Path, sub, keyword: str, *extra: str) -> Case:
+    """Check `sub` (a list, or raw text) against split 'val' of the line world; nothing is ever written."""
+    data = _line(root)
+    p = root / "sub.json"
+    p.write_text(sub if isinstance(sub, str) else json.dumps(sub))
+    args = ["evaluate", "--check-submission", str(p), "--split", "val", "--data-dir", str(data), *extra]
+    return Case(args, "sub.json", keyword, root / "nothing-written")
+
+
+SUB = [
+    {"instr_id": "7_0", "trajectory": [["a", 0, 0], ["b", 0, 0], ["c", 0, 0], ["d", 0, 0]]},
+    {"instr_id": "7_1", "trajectory": [["a", 0, 0], ["b", 0, 0]]},
+    {"instr_id": "8_0", "trajectory": [["d", 0, 0], ["c", 0, 0]]},
+]
+
+
+@case("submission_not_a_list")
+def _(root, bb):
+    return _submission(root, {"7_0": SUB[0]["trajectory"]}, "expected a JSON array")
+
+
+@case("submission_missing_id")
+def _(root, bb):
+    return _submission(root, SUB[:2], "1 problem, .*record 8_0: missing")
+
+
+@case("submission_duplicate_id")
+def _(root, bb):
+    return _submission(root, [*SUB, SUB[0]], "record 3 \\(instr_id 7_0\\).*duplicate instr_id")
+
+
+@case("submission_wrong_start")
+def _(root, bb):
+    return _submission(root, [SUB[0], {"instr_id": "7_1", "trajectory": [["b", 0, 0]]}, SUB[2]], "7_1.*starts at b")
+
+
+@case("submission_teleport")
+def _(root, bb):
+    sub = [{"instr_id": "7_0", "trajectory": [["a", 0, 0], ["d", 0, 0]]}, *SUB[1:]]
+    return _submission(root, sub, "trajectory\\[1\\].*a -> d is not an edge.*teleport")
+
+
+@case("submission_nan_heading")  # strict JSON refuses NaN; a submission's NaN is reported on its record
+def _(root, bb):
+    return _submission(
+        root, json.dumps(SUB).replace('["b", 0, 0]', '["b", NaN, 0]', 1), "7_0.*heading nan is not a finite"
+    )
+
+
+@case("submission_plain_viewpoint_list")  # evaluate accepts it; the leaderboard does not
+def _(root, bb):
+    return _submission(root, [SUB[0], {"instr_id": "7_1", "trajectory": ["a", "b"]}, SUB[2]], "leaderboard layout")
+
+
+@case("submission_with_scoring_options")
+def _(root, bb):
+    c = _submission(root, SUB, "does not go with --check-submission", "--output", str(root / "m.json"))
+    return c._replace(bad="--output", output=root / "m.json")
+
+
+# ---------------------------------------------------------------- comparisons (navgpt2 compare)
+
+
+def _compare(root: Path, sources: list[Path], keyword: str, bad: str, *extra: str, split: str = "val") -> Case:
+    data = root / "data" if (root / "data").exists() else _line(root)
+    out = root / "cmp"
+    args = ["compare", *map(str, sources), "--split", split, "--data-dir", str(data), "--out", str(out), *extra]
+    return Case(args, bad, keyword, out / "compare.json")
+
+
+@case("compare_one_source")
+def _(root, bb):
+    return _compare(root, [_dump(root / "a.json", GT)], "at least two", "SOURCES")
+
+
+@case("compare_source_missing")
+def _(root, bb):
+    return _compare(root, [_dump(root / "a.json", GT), root / "ghost.json"], "not found", "ghost.json")
+
+
+@case("compare_dir_without_predictions")
+def _(root, bb):
+    (root / "runs" / "seed0").mkdir(parents=True)
+    return _compare(root, [_dump(root / "a.json", GT), root / "runs"], "no val_predictions.json", "runs")
+
+
+@case("compare_run_without_predictions")  # a trained run not yet evaluated on the split
+def _(root, bb):
+    (root / "runs" / "seed0").mkdir(parents=True)
+    (root / "runs" / "seed0" / "best.safetensors").write_bytes(b"")
+    return _compare(root, [_dump(root / "a.json", GT), root / "runs"], "evaluate --checkpoint", "seed0")
+
+
+@case("compare_bad_predictions")
+def _(root, bb):
+    bad = _dump(root / "b.json", [GT[0], {"instr_id": "7_1", "trajectory": ["b"]}, GT[2]])
+    return _compare(root, [_dump(root / "a.json", GT), bad], "7_1.*starts at b", "b.json")
+
+
+@case("compare_bad_metrics_history")
+def _(root, bb):
+    run = root / "run"
+    _dump(run / "val_predictions.json", GT)
+    (run / "metrics.jsonl").write_text('{"iteration": 50, "splits": {"val_seen": {"SR": 1}}}\nnot json\n')
+    return _compare(
+        root, [_dump(root / "a.json", GT), run], "line 2.*iteration", "metrics.jsonl", "--select-split", "val_seen"
+    )
+
+
+@case("compare_split_without_ground_truth")
+def _(root, bb):
+    data = _line(root)
+    _dump(data / "annotations" / "R2R_test.json", [{**EPISODES[0], "path": ["a"]}])
+    preds = _dump(root / "a.json", [{"instr_id": f"7_{k}", "trajectory": ["a"]} for k in range(2)])
+    return _compare(root, [preds, preds], "has no ground truth", "R2R_test.json", split="test")
+
+
+@case("compare_resamples_too_few")
+def _(root, bb):
+    a = _dump(root / "a.json", GT)
+    return _compare(root, [a, a], "int >= 100, got 10", "--resamples", "--resamples", "10")
+
+
+@case("compare_out_foreign_dir")
+def _(root, bb):
+    _dump(root / "cmp" / "mine.txt", "keep")
+    a = _dump(root / "a.json", GT)
+    return _compare(root, [a, a], "without compare.json", "cmp")
+
+
+@case("compare_out_is_the_data_dir")
+def _(root, bb):
+    a = _dump(root / "a.json", GT)
+    c = _compare(root, [a, a], "overlaps the input", "data")
+    return c._replace(args=[*c.args[:-1], str(root / "data")], output=root / "data" / "compare.json")
+
+
 # ---------------------------------------------------------------- CLI options
 
 

@@ -6,7 +6,7 @@ import json
 import os
 import stat
 import tempfile
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -43,10 +43,13 @@ def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return obj
 
 
-def read_json(path: str | Path) -> Any:
+def read_json(path: str | Path, *, nonfinite: bool = False, pairs_hook: Callable | None = None) -> Any:
     """Parse a strict JSON file into Python values, or raise one InputError naming the file: missing, not a regular
     file, not UTF-8 (a UTF-8 byte-order mark is allowed), invalid JSON, NaN or Infinity, a key repeated in one
-    object (Python would keep the last silently), nesting too deep or an integer too long to parse."""
+    object (Python would keep the last silently), nesting too deep or an integer too long to parse.
+
+    For a checker that reports such values per record instead: `nonfinite` parses NaN and Infinity to floats, and
+    `pairs_hook` (an `object_pairs_hook`) replaces the refusal of repeated keys."""
     path = check_input_file(path, "a JSON file")
     try:
         raw = path.read_bytes()
@@ -57,7 +60,8 @@ def read_json(path: str | Path) -> Any:
     except UnicodeDecodeError as e:
         raise InputError(path, f"not UTF-8 text (byte {e.start})") from None
     try:
-        return json.loads(text, parse_constant=_no_constant, object_pairs_hook=_unique_keys)
+        constant = float if nonfinite else _no_constant
+        return json.loads(text, parse_constant=constant, object_pairs_hook=pairs_hook or _unique_keys)
     except json.JSONDecodeError as e:
         raise InputError(path, f"invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
     except RecursionError:
