@@ -202,17 +202,14 @@ def table(result: dict) -> str:
                 row += f"{_f(d['p'], 7, 4)}"
             lines.append(row)
     for s in result["selection"]:
-        chosen = f"; best.safetensors was chosen on {s['chosen_on'][0]} {s['chosen_on'][1]}" if s["chosen_on"] else ""
         parts = [
-            f"{m} max {v['max']:.2f} (it. {v['max_iteration']}) vs {v['at_selected']:.2f} (it. {v['selected_iteration']})"
-            f", gap {v['gap']:.2f}"
+            f"{m} {v['max']:.2f} at its best evaluation (it. {v['max_iteration']}) vs {v['at_selected']:.2f} at the "
+            f"one {s['select_split']} picks (it. {v['selected_iteration']}), gap {v['gap']:.2f}"
             for m, v in s["metrics"].items()
             if m in ("SR", "SPL")
         ]
-        lines.append(
-            f"selection bias, {s['label']} {s['run']}: {result['split']} at the evaluation best on "
-            f"{s['select_split']} vs the max over evaluations{chosen}: " + "; ".join(parts)
-        )
+        picked = f"; its best.safetensors was picked on {' '.join(s['chosen_on'])}" if s["chosen_on"] else ""
+        lines.append(f"selection bias, {s['label']} {s['run']}, {result['split']}: " + "; ".join(parts) + picked)
     return "\n".join(lines)
 
 

@@ -10,7 +10,7 @@ from cli import app
 from pipeline.r2r.metrics import METRIC_KEYS
 from policy import checkpoint, run_dir
 from policy.run_history import CONFIG_FILE, METRICS_FILE
-from tests.conftest import grid_nodes, write_scan
+from tests.conftest import grid_nodes, real_data, write_scan
 
 ROUTES = [[f"g{r}0", f"g{r}1", f"g{r}2"] for r in range(4)] + [[f"g0{c}", f"g1{c}", f"g2{c}"] for c in range(4)]
 ROUTES += [["g00", "g01", "g11"], ["g33", "g32", "g22"]]  # 10 routes of 4 m: staying at the start fails (NE 4 m)
@@ -133,8 +133,32 @@ def test_a_dir_of_seed_runs_is_one_group_with_its_seed_spread_and_selection_bias
     assert sel[str(seeds / "seed0")] == {"max": 50.0, "at_selected": 35.0, "gap": 15.0, "selected_iteration": 100, "max_iteration": 150}  # fmt: skip
     assert sel[str(seeds / "seed1")]["gap"] == 10.0 and sel[str(seeds / "seed1")]["selected_iteration"] == 50
     assert res["selection"][0]["chosen_on"] == ["val_unseen", "SPL"]
-    assert "selection bias, B" in text and "gap 15.00" in text and "chosen on val_unseen SPL" in text
+    assert "selection bias, B" in text and "gap 15.00" in text and "picked on val_unseen SPL" in text
 
 
 def test_run_history_names_match_the_writers():
     assert METRICS_FILE == run_dir.METRICS_FILE and CONFIG_FILE == checkpoint.CONFIG
+
+
+def _real_preds(records, follow: bool) -> list[dict]:
+    return [
+        {"instr_id": f"{r['path_id']}_{k}", "trajectory": [[v, 0.0, 0.0] for v in (r["path"] if follow else r["path"][:1])]}
+        for r in records
+        for k in range(len(r["instructions"]))
+    ]  # fmt: skip
+
+
+@pytest.mark.realdata
+def test_real_val_unseen_clusters_by_path_and_separates_ground_truth_from_staying(tmp_path):
+    root = real_data("R2R")
+    records = json.loads((root / "annotations" / "R2R_val_unseen.json").read_text())
+    gt = _write(tmp_path / "gt.json", _real_preds(records, True))
+    stay = _write(tmp_path / "stay.json", _real_preds(records, False))
+    out = tmp_path / "cmp"
+    r = _run("compare", stay, gt, "--split", "val_unseen", "--data-dir", root, "--out", out, "--resamples", "2000")
+    assert r.exit_code == 0, r.output
+    res = json.loads((out / "compare.json").read_text())
+    assert (res["episodes"], res["clusters"]) == (2349, 783)
+    sr = res["differences"][0]["metrics"]["SR"]
+    assert sr["ci"][0] > 90.0 and sr["p"] == pytest.approx(1 / 2001)
+    assert _metric(res, "B", "SR")["ci"] == [100.0, 100.0]

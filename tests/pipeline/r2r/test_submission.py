@@ -9,7 +9,8 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
-from tests.conftest import LINE_EDGES, LINE_NODES, write_scan
+from pipeline.r2r.datadir import DataDir
+from tests.conftest import LINE_EDGES, LINE_NODES, real_data, write_scan
 
 VALID = [
     {"instr_id": "7_0", "trajectory": [["a", 0.0, 0.0], ["b", 0.5, 0.0], ["b", 1.0, -0.2], ["c", 1.0, 0.0]]},
@@ -137,3 +138,25 @@ def test_an_unreadable_file_is_one_line(data, tmp_path, content, needle):
 def test_scoring_options_are_refused_beside_it(data, tmp_path):
     r, _ = _check(data, tmp_path, VALID, "--allow-partial")
     assert r.exit_code == 2 and "error: --allow-partial: does not go with --check-submission" in r.stderr
+
+
+@pytest.mark.realdata
+def test_real_test_split_staying_at_every_start_is_valid_and_a_teleport_is_not(tmp_path):
+    root = real_data("R2R")
+    records = json.loads((root / "annotations" / "R2R_test.json").read_text())
+    sub = [
+        {"instr_id": f"{r['path_id']}_{k}", "trajectory": [[r["path"][0], r["heading"], 0.0]]}
+        for r in records
+        for k in range(len(r["instructions"]))
+    ]
+    r, path = _check(root, tmp_path, sub)
+    assert r.exit_code == 0, r.output
+    assert f"{len(sub)} episodes" in r.stdout
+    g, start = DataDir(root).graph(records[0]["scan"]), records[0]["path"][0]
+    far = next(v for v in g.viewpoints if v != start and not g.is_adjacent(start, v))
+    sub[0]["trajectory"].append([far, 0.0, 0.0])
+    r, path = _check(root, tmp_path, sub)
+    lines = _problems(r, path)
+    assert lines == [
+        f"record 0 (instr_id {sub[0]['instr_id']}): field 'trajectory[1]': move {start} -> {far} is not an edge of scan {g.scan} (a teleport)"
+    ]
