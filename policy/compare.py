@@ -27,6 +27,7 @@ from pipeline.r2r.scoring import score_trajectories
 from policy.run_history import METRICS_FILE, chosen_on, predictions_path, read_history, selection_gaps
 
 MARKER, TABLE_CSV = "compare.json", "compare.csv"
+MAX_RESAMPLES = 1_000_000  # the replicates are held in memory: [resamples, metrics] float64 per group
 HIGHER_IS_BETTER = tuple(k for k in METRIC_KEYS if k in PERCENT_KEYS)
 
 
@@ -45,6 +46,8 @@ class CompareConfig:
         if len(self.sources) < 2:
             raise InputError("SOURCES", f"expected at least two predictions files or run dirs, got {len(self.sources)}")
         check_int(self.resamples, "--resamples", "resamples", 100)
+        if self.resamples > MAX_RESAMPLES:
+            raise InputError("--resamples", f"expected at most {MAX_RESAMPLES:,}, got {self.resamples:,}")
         check_int(self.seed, "--seed", "seed", 0)
 
 
@@ -108,7 +111,6 @@ def compare(cfg: CompareConfig) -> dict:
     per_run = {g.label: [episode_matrix(p, data, cfg.split) for p in g.members] for g in groups}
     values = {label: np.mean(mats, axis=0) for label, mats in per_run.items()}  # [n, k] mean over runs
     n_clusters = int(codes.max()) + 1
-    counts = sig.resample_counts(n_clusters, cfg.resamples, cfg.seed)  # [R, C], shared: the pairs stay paired
     out: dict = {
         "split": cfg.split,
         "episodes": len(episodes),
@@ -124,7 +126,7 @@ def compare(cfg: CompareConfig) -> dict:
     }
     for g in groups:
         sums, sizes = sig.cluster_sums(values[g.label], codes)
-        reps = sig.bootstrap_means(sums, sizes, counts)
+        reps = sig.bootstrap_means(sums, sizes, cfg.resamples, cfg.seed)
         lo, hi = sig.percentile_ci(reps, cfg.level)
         run_means = np.array([m.mean(axis=0) for m in per_run[g.label]])  # [S, k]
         metrics = {}
@@ -142,7 +144,7 @@ def compare(cfg: CompareConfig) -> dict:
     for k_pair, g in enumerate(groups[1:], 1):
         diff = values[g.label] - values[base.label]  # [n, k] paired by instr_id (the split's episode order)
         sums, sizes = sig.cluster_sums(diff, codes)
-        lo, hi = sig.percentile_ci(sig.bootstrap_means(sums, sizes, counts), cfg.level)
+        lo, hi = sig.percentile_ci(sig.bootstrap_means(sums, sizes, cfg.resamples, cfg.seed), cfg.level)
         p = sig.paired_permutation_pvalue(sums, cfg.resamples, cfg.seed + k_pair)
         metrics = {
             k: {"diff": float(diff[:, j].mean()), "ci": _ci(lo, hi, j), "p": float(p[j])}

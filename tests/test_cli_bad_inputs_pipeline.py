@@ -626,6 +626,12 @@ def _(root, bb):
     return _compare(root, [a, a], "int >= 100, got 10", "--resamples", "--resamples", "10")
 
 
+@case("compare_resamples_too_many")  # the replicates are held in memory
+def _(root, bb):
+    a = _dump(root / "a.json", GT)
+    return _compare(root, [a, a], "at most 1,000,000", "--resamples", "--resamples", "2000000")
+
+
 @case("compare_out_foreign_dir")
 def _(root, bb):
     _dump(root / "cmp" / "mine.txt", "keep")

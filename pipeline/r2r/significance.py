@@ -17,7 +17,7 @@ clusters (`cluster_codes` turns the `path_id` of each episode into a cluster ind
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Sequence
+from collections.abc import Hashable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,23 +41,30 @@ def cluster_sums(values: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray, np.
     return sums, sizes
 
 
+def _count_blocks(n_clusters: int, resamples: int, seed: int) -> Iterator[np.ndarray]:
+    """Blocks of at most CHUNK rows of the [R, C] draw counts (see `resample_counts`), in order."""
+    rng = np.random.default_rng(seed)
+    for lo in range(0, resamples, CHUNK):
+        rows = min(CHUNK, resamples - lo)
+        draws = rng.integers(0, n_clusters, size=(rows, n_clusters))  # [rows, C] cluster indices
+        offsets = np.arange(rows)[:, None] * n_clusters
+        yield np.bincount((draws + offsets).ravel(), minlength=rows * n_clusters).reshape(rows, -1).astype(float)
+
+
 def resample_counts(n_clusters: int, resamples: int, seed: int) -> np.ndarray:
     """[R, C] how often each cluster is drawn in each of `resamples` draws of `n_clusters` clusters with
     replacement; the same (n_clusters, resamples, seed) gives the same counts on every machine."""
-    rng = np.random.default_rng(seed)
-    out = np.empty((resamples, n_clusters), dtype=np.float64)
-    for lo in range(0, resamples, CHUNK):
-        hi = min(lo + CHUNK, resamples)
-        draws = rng.integers(0, n_clusters, size=(hi - lo, n_clusters))  # [chunk, C] cluster indices
-        offsets = np.arange(hi - lo)[:, None] * n_clusters
-        out[lo:hi] = np.bincount((draws + offsets).ravel(), minlength=(hi - lo) * n_clusters).reshape(hi - lo, -1)
+    return np.vstack(list(_count_blocks(n_clusters, resamples, seed)))
+
+
+def bootstrap_means(sums: np.ndarray, sizes: np.ndarray, resamples: int, seed: int) -> np.ndarray:
+    """[R, k] episode means of each resample of `resample_counts(C, resamples, seed)`: the episodes of the drawn
+    clusters pooled (a cluster drawn twice counts twice), i.e. (counts @ sums) / (counts @ sizes). Calls with the
+    same seed resample the same clusters, so the intervals of two agents and of their difference are paired."""
+    out = np.empty((resamples, sums.shape[1]))
+    for k, counts in enumerate(_count_blocks(len(sizes), resamples, seed)):
+        out[k * CHUNK : k * CHUNK + len(counts)] = (counts @ sums) / (counts @ sizes)[:, None]
     return out
-
-
-def bootstrap_means(sums: np.ndarray, sizes: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """[R, k] episode means of each resample: the episodes of the drawn clusters pooled (a cluster drawn twice
-    counts twice), i.e. (counts @ sums) / (counts @ sizes)."""
-    return (counts @ sums) / (counts @ sizes)[:, None]
 
 
 def percentile_ci(replicates: np.ndarray, level: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
@@ -75,22 +82,23 @@ def paired_permutation_pvalue(diff_sums: np.ndarray, resamples: int, seed: int) 
     (Phipson & Smyth 2010: never 0). Identical A and B give 1.
     """
     diff_sums = np.asarray(diff_sums, dtype=np.float64)
+    observed = np.abs(diff_sums.sum(axis=0))  # [k]
+    tol = 1e-9 * np.maximum(1.0, observed)  # the identity pattern summed in another order must count as a hit
     out = np.empty(diff_sums.shape[1])
-    random_signs: np.ndarray | None = None
+    sampled = []
     for j in range(diff_sums.shape[1]):
-        d = diff_sums[:, j]
-        d = d[d != 0.0]
-        observed = abs(d.sum())
-        tol = 1e-9 * max(1.0, observed)  # the identity pattern summed in another order must count as a hit
-        if 2 ** len(d) <= resamples:
-            bits = (np.arange(2 ** len(d))[:, None] >> np.arange(len(d))) & 1  # [2^m, m] every pattern once
-            out[j] = float(np.mean(np.abs((1.0 - 2.0 * bits) @ d) >= observed - tol))
+        d = diff_sums[diff_sums[:, j] != 0.0, j]
+        if 2 ** len(d) > resamples:
+            sampled.append(j)
             continue
-        if random_signs is None:  # one set of patterns for every metric, drawn once
-            rng = np.random.default_rng(seed)
-            random_signs = rng.choice(np.array([-1.0, 1.0]), size=(resamples, diff_sums.shape[0]))
-        hits = int(np.sum(np.abs(random_signs @ diff_sums[:, j]) >= observed - tol))
-        out[j] = (1 + hits) / (1 + resamples)
+        bits = (np.arange(2 ** len(d))[:, None] >> np.arange(len(d))) & 1  # [2^m, m] every pattern once
+        out[j] = float(np.mean(np.abs((1.0 - 2.0 * bits) @ d) >= observed[j] - tol[j]))
+    if sampled:  # one set of random patterns for every such metric, drawn in blocks
+        rng, hits = np.random.default_rng(seed), np.zeros(len(sampled))
+        for lo in range(0, resamples, CHUNK):
+            signs = rng.choice(np.array([-1.0, 1.0]), size=(min(CHUNK, resamples - lo), diff_sums.shape[0]))
+            hits += np.sum(np.abs(signs @ diff_sums[:, sampled]) >= observed[sampled] - tol[sampled], axis=0)
+        out[sampled] = (1 + hits) / (1 + resamples)
     return out
 
 

@@ -11,7 +11,7 @@ from pipeline.r2r import significance as sig
 def _replicates(values, cluster_ids, resamples=10_000, seed=0):
     codes = sig.cluster_codes(cluster_ids)
     sums, sizes = sig.cluster_sums(np.asarray(values, float)[:, None], codes)
-    return sig.bootstrap_means(sums, sizes, sig.resample_counts(len(sizes), resamples, seed))[:, 0]
+    return sig.bootstrap_means(sums, sizes, resamples, seed)[:, 0]
 
 
 def test_cluster_codes_number_by_first_appearance():
@@ -30,6 +30,14 @@ def test_resample_counts_draw_every_cluster_count_and_repeat_with_the_seed():
     assert np.array_equal(a, sig.resample_counts(7, 2500, seed=3))
     assert not np.array_equal(a, sig.resample_counts(7, 2500, seed=4))
     assert a.mean() == pytest.approx(1.0, abs=0.02)  # each cluster drawn once per resample on average
+
+
+def test_bootstrap_means_are_the_means_of_the_resample_counts():
+    values = np.arange(12, dtype=float).reshape(6, 2)
+    sums, sizes = sig.cluster_sums(values, np.array([0, 0, 1, 2, 2, 2]))
+    counts = sig.resample_counts(3, 2500, seed=5)
+    expected = (counts @ sums) / (counts @ sizes)[:, None]
+    assert np.allclose(sig.bootstrap_means(sums, sizes, 2500, seed=5), expected)
 
 
 def test_bootstrap_resamples_whole_clusters():
