@@ -191,12 +191,12 @@ def table(result: dict) -> str:
     ]
     diffs = {d["b"]: d["metrics"] for d in result["differences"]}
     base = result["groups"][0]["label"]
-    head = f"{'metric':<7}{'':2}{'mean':>8}  {f'{level}% CI':<18}{'ep. se':>7}{'seed sd':>8}"
+    head = f"{'metric':<7}{'':2}{'mean':>8}  {f'{level}% CI':<16}{'ep. se':>7}{'seed sd':>8}"
     lines.append(head + f"   {'diff vs ' + base:>9}  {f'{level}% CI':<18}{'p':>7}")
     for k in result["metrics"]:
         for g in result["groups"]:
             m = g["metrics"][k]
-            row = f"{k:<7}{g['label']:2}{_f(m['mean'], 8)}  [{_f(m['ci'][0])}, {_f(m['ci'][1])}]"
+            row = f"{k:<7}{g['label']:2}{_f(m['mean'], 8)}  [{_f(m['ci'][0], 6)}, {_f(m['ci'][1], 6)}]"
             row += f"{_f(m['episode_se'])}{_f(m['seed_sd'], 8)}"
             if g["label"] in diffs:
                 d = diffs[g["label"]][k]
