@@ -122,8 +122,15 @@ def aligned_latents(backbone_dir: str | Path) -> bool:
 
     base = stage1_base(backbone_dir) or Path(backbone_dir)
     if (base / PRETRAIN_FILE).is_file():
-        recipe = read_json(base / PRETRAIN_FILE).get("pretrain", {}).get("recipe", {})
-        return float(recipe.get("align_weight") or 0.0) > 0.0
+        meta = read_json(base / PRETRAIN_FILE)
+        pretrain = meta.get("pretrain") if isinstance(meta, dict) else None
+        recipe = pretrain.get("recipe") if isinstance(pretrain, dict) else None
+        weight = recipe.get("align_weight") if isinstance(recipe, dict) else None
+        if weight is not None and not isinstance(weight, (int, float)):
+            raise InputError(
+                base / PRETRAIN_FILE, f"expected a number, got {weight!r}", field="pretrain.recipe.align_weight"
+            )
+        return bool(weight) and weight > 0
     return not (base / TINY_RANDOM_FILE).is_file()
 
 
