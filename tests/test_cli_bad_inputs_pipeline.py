@@ -1462,7 +1462,7 @@ def _(root, bb):
     return _visualize(
         root,
         "no_such_views",
-        "expected 'demo', a directory of view images",
+        r"expected 'demo', .*a directory of view images",
         extra=("--views", str(root / "no_such_views")),
     )
 
