@@ -132,7 +132,7 @@ def _identity(cfg: ExtractConfig, fingerprint: dict, source_fp: dict, aligned: b
         "compute_dtype": cfg.dtype,
         "image_source": source_fp,
         "numerics": numerics.record(),  # not part of the identity: the same latents up to rounding
-        "aligned_latents": aligned,  # a property of the backbone (in the identity): what the match features need
+        "aligned_latents": aligned,  # follows from the backbone, so no identity key: what the match features need
     }
 
 
