@@ -27,6 +27,16 @@ BackbonePath = Annotated[Path | None, opt("local HF dir of the backbone (else th
 Images = Annotated[str, opt("'demo', 'mp3d:DIR' (Matterport3D skyboxes), a view-image dir, or ViT features .h5/.lmdb")]
 Preset = Annotated[str, opt("a manifests/<kind>_<name>.json name or a JSON path ('official': the paper's)")]
 Sets = Annotated[list[str] | None, opt("override a config field, e.g. policy.match_bins=8 (docs/training.md)", "--set")]
+Latents = Annotated[str | None, opt("'decoupled' (the store) or 'joint' (the paper's joint prompt, online)")]
+JointImages = Annotated[str, opt("--latents joint: the store's image source (see extract --images)", "--images")]
+
+
+def check_latents(value: str | None) -> str | None:
+    from policy.config import LATENTS
+
+    if value is not None and value not in LATENTS:
+        raise InputError("--latents", f"expected one of {', '.join(LATENTS)}, got {value!r}")
+    return value
 
 
 def command(name: str | None = None):
@@ -149,14 +159,18 @@ def train_policy(
     init_from: Annotated[Path | None, opt("start from this checkpoint's weights (e.g. DAgger after BC)")] = None,
     aug: Annotated[Path | None, opt("augmentation file (PREVALENT format), mixed 1:1")] = None,
     resume: Annotated[bool, opt("continue the run in --out from its last checkpoint")] = False,
+    latents: Latents = None,
+    images: JointImages = "demo",
+    backbone_path: BackbonePath = None,
 ) -> None:
     """Train the GASA graph policy with BC + DAgger on the cached latents."""
     from policy.config import TrainConfig
     from policy.train import train_policy as run
 
     paths = {"init_from": init_from and str(init_from), "aug_path": aug and str(aug)}
-    cfg = from_cli(TrainConfig, set_, preset, "train", iterations=iterations, seed=seed, **paths)
-    typer.echo(run(cfg, store, data_dir, out, resume=resume).table())
+    cfg = from_cli(TrainConfig, set_, preset, "train", iterations=iterations, seed=seed, latents=latents, **paths)
+    summary = run(cfg, store, data_dir, out, resume=resume, images=images, backbone_path=backbone_path)
+    typer.echo(summary.table())
 
 
 @command()
@@ -170,12 +184,16 @@ def evaluate(
     output: Annotated[Path | None, opt("metrics JSON to write (with --checkpoint: predictions beside it)")] = None,
     allow_partial: Annotated[bool, opt("score the episodes present, report the missing")] = False,
     check_submission: Annotated[Path | None, opt("leaderboard file: list its faults on --split, no scoring")] = None,
+    latents: Annotated[str | None, opt("with --checkpoint: 'decoupled' or 'joint' (default: as trained)")] = None,
+    images: JointImages = "demo",
+    backbone_path: BackbonePath = None,
 ) -> None:
     """Score a predictions file, or roll out a trained policy (--checkpoint), on a split; or check a submission."""
     if check_submission is not None:
         from pipeline.r2r.submission import check_submission_job
 
         given = {"--predictions": predictions, "--checkpoint": checkpoint, "--output": output, "--blind": blind}
+        given["--latents"] = latents
         if bad := next((k for k, v in given.items() if v is not None), "--allow-partial" if allow_partial else None):
             raise InputError(bad, "does not go with --check-submission (it checks the file, it scores nothing)")
         typer.echo(check_submission_job(check_submission, data_dir, split, echo=typer.echo))
@@ -188,12 +206,16 @@ def evaluate(
         if allow_partial:
             raise InputError("--allow-partial", "goes with --predictions (a checkpoint's rollout covers the split)")
 
-        typer.echo(evaluate_checkpoint_job(checkpoint, store, data_dir, split, blind=blind, output=output))
+        from policy.predict import JointOptions
+
+        joint = JointOptions(check_latents(latents), images, backbone_path)
+        typer.echo(evaluate_checkpoint_job(checkpoint, store, data_dir, split, blind=blind, output=output, joint=joint))
     else:
         from pipeline.r2r.scoring import evaluate_predictions_job
 
-        if blind is not None:
-            raise InputError("--blind", "goes with --checkpoint (a predictions file is scored as it is)")
+        if blind is not None or latents is not None:
+            flag = "--blind" if blind is not None else "--latents"
+            raise InputError(flag, "goes with --checkpoint (a predictions file is scored as it is)")
 
         typer.echo(evaluate_predictions_job(predictions, data_dir, split, output=output, allow_partial=allow_partial))
 
@@ -246,12 +268,13 @@ def reason(
     images: Images = "demo",
     out: Annotated[Path | None, opt("write reasoning.jsonl, map PNGs and HTML pages here")] = None,
     set_: Annotated[list[str] | None, opt("generation: num_beams=5, max_new_tokens=256, ...", "--set")] = None,
+    latents: Annotated[str | None, opt("the rollout's latents: 'decoupled' or 'joint' (default: as trained)")] = None,
 ) -> None:
     """Explain each step of a policy's rollout with the frozen LLM (the paper's joint prompt); score agreement."""
     from policy.reason import ReasonConfig, run_reason
 
     paths = dict(checkpoint=checkpoint, store=store, data_dir=data_dir, backbone_path=backbone_path, out=out)
-    cfg = from_cli(ReasonConfig, set_, backbone=backbone, images=images, **paths)
+    cfg = from_cli(ReasonConfig, set_, backbone=backbone, images=images, latents=check_latents(latents), **paths)
     typer.echo(run_reason(cfg, instr_ids=episode, split=split, limit=limit, echo=typer.echo).summary())
 
 

@@ -22,6 +22,7 @@ BEST_METRICS = ("SR", "OSR", "SPL", "nDTW", "sDTW", "CLS")  # of pipeline.r2r.me
 MODES = ("bc+dagger", "bc")
 LR_SCHEDULES = ("constant", "cosine")
 DAGGER_FEEDBACKS = ("sample", "expl_sample")
+LATENTS = ("decoupled", "joint")  # what the policy reads: the store, or the joint prompt online (policy.joint)
 ABLATIONS = ("full", "no-policy")
 ATTENTION_KERNELS = ("math", "sdpa")
 VARIANTS = ("navgpt2", "official")
@@ -146,6 +147,9 @@ class TrainConfig:
     aug_path: str | None = None  # augmentation file (PREVALENT format), mixed 1:1 with train batches
     init_from: str | None = None  # policy checkpoint whose weights start the run (fine-tuning, e.g. DAgger after BC)
     blind: bool = False  # zero every view latent, train and eval (the "blind" baseline)
+    # "decoupled": the store's latents (views and instructions encoded apart, once); "joint": the paper's joint
+    # prompt re-encoded by the frozen LLM at every decision (policy.joint; slower, needs the store's image source)
+    latents: str = "decoupled"
     seed: int = 0  # seeds weights, episode order, dropout and sampling
     # bf16 autocast for matmuls (fp32 master weights); default: where bf16 is native (AMX-BF16: ~7x faster than
     # fp32; emulated on plain AVX-512 it is ~3x slower), see pipeline.common.precision; the saved config keeps it
@@ -181,6 +185,8 @@ class TrainConfig:
                     f"expected fewer than iterations ({self.iterations}) so the cosine has iterations to decay over, got {self.lr_decay_start!r}",
                     field="lr_decay_start",
                 )
+        if self.latents not in LATENTS:
+            raise InputError(WHERE, f"expected one of {', '.join(LATENTS)}, got {self.latents!r}", field="latents")
         if self.mode not in MODES:
             raise InputError(WHERE, f"expected one of {', '.join(MODES)}, got {self.mode!r}", field="mode")
         if self.dagger_feedback not in DAGGER_FEEDBACKS:

@@ -46,14 +46,23 @@ class EpisodeState:
 
 
 class NavEnv:
-    """Episodes of one data dir read through one latent store; `blind` zeroes every view latent."""
+    """Episodes of one data dir read through one latent store; `blind` zeroes every view latent. With `joint`
+    (a `policy.joint.JointEncoder`, `--latents joint`) the policy reads latents of the joint prompt computed at
+    each decision instead of the store's; the store still keys the views."""
 
     def __init__(
-        self, data: DataDir, store: LatentStore, *, blind: bool = False, cache_bytes: int = UNIT_CACHE_BYTES
+        self,
+        data: DataDir,
+        store: LatentStore,
+        *,
+        blind: bool = False,
+        cache_bytes: int = UNIT_CACHE_BYTES,
+        joint=None,
     ) -> None:
         self.data = data
         self.store = store
         self.blind = blind
+        self.joint = joint
         self._cands: dict[tuple[str, str], tuple[list[Candidate], np.ndarray]] = {}
         # the match features' unit vectors, bounded (`policy.byte_cache`: 318 MB of views and 6.9 GB of R2R train
         # instructions at XL width otherwise): store row -> [d]; (instr_id, window) -> [L, d]

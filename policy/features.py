@@ -16,10 +16,11 @@ from torch import Tensor
 from pipeline.r2r.annotations import Episode
 from pipeline.r2r.candidates import Candidate, view_heading_elevation
 from pipeline.store.latents import N_QUERY
+from pipeline.vlm.joint import JointLatents
 from policy.batch import LOC_DIM, POSE_DIM, GraphBatch, InstructionBatch, PanoramaBatch, location_features
 from policy.config import PolicyConfig
 from policy.env import EpisodeState, NavEnv
-from policy.match import match_features
+from policy.match import match_features, phrase_means, unit_rows
 
 CAND_BUCKET, NODE_BUCKET, TOKEN_BUCKET = 4, 8, 16
 
@@ -33,9 +34,13 @@ def autocast_context(bf16: bool) -> Callable[[], AbstractContextManager]:
 
 
 def instruction_batch(env: NavEnv, episodes: list[Episode], dtype: torch.dtype) -> InstructionBatch:
-    lat = env.instruction_latents(episodes)
+    return instruction_batch_of(env.instruction_latents(episodes), env.store.d_model, dtype)
+
+
+def instruction_batch_of(lat: Sequence[np.ndarray], d: int, dtype: torch.dtype) -> InstructionBatch:
+    """[L_i, d] latents (one per episode, or per decision with `--latents joint`), padded."""
     b, length = len(lat), round_up(max(len(x) for x in lat), TOKEN_BUCKET)
-    out = np.zeros((b, length, env.store.d_model), dtype=np.float16)
+    out = np.zeros((b, length, d), dtype=np.float16)
     mask = np.zeros((b, length), dtype=bool)
     for i, x in enumerate(lat):
         out[i, : len(x)] = x
@@ -81,6 +86,22 @@ def matches(env: NavEnv, states: list[EpisodeState], rows: list[np.ndarray], ste
     return out
 
 
+def joint_matches(joint: Sequence[JointLatents], step: int, cfg: PolicyConfig) -> list[np.ndarray] | None:
+    """`matches` over each decision's joint latents (`policy.joint`): the same features, from the instruction
+    and view latents of that decision's joint prompt."""
+    if not cfg.match_bins:
+        return None
+    return [
+        match_features(
+            unit_rows(j.views.astype(np.float32).mean(axis=1)),
+            unit_rows(phrase_means(j.instruction, cfg.match_window)),
+            step,
+            cfg.match_bins,
+        )
+        for j in joint
+    ]
+
+
 def panorama_batch(
     env: NavEnv,
     rows: list[np.ndarray],
@@ -88,9 +109,11 @@ def panorama_batch(
     dtype: torch.dtype,
     matches: list[np.ndarray] | None = None,
     with_views: bool = True,
+    joint_views: Sequence[np.ndarray] | None = None,
 ) -> PanoramaBatch:
     """The padded candidates of each decision. `with_views` False: no view latents are read (None), for a
-    caller that brings `merge_views` itself (a `ViewEmbeddingCache`) or a match-only policy."""
+    caller that brings `merge_views` itself (a `ViewEmbeddingCache`) or a match-only policy. `joint_views`: each
+    decision's [c, Q, D] joint latents (`--latents joint`) instead of the store's rows."""
     b, c = len(rows), round_up(max(len(r) for r in rows), CAND_BUCKET)
     loc = np.zeros((b, c, LOC_DIM), dtype=np.float32)
     mask = np.zeros((b, c), dtype=bool)
@@ -100,7 +123,8 @@ def panorama_batch(
     views = torch.zeros(b, c, N_QUERY, env.store.d_model, dtype=dtype) if with_views else None
     flat = np.concatenate(rows)
     if views is not None and len(flat) and not env.blind:
-        views[torch.from_numpy(mask)] = torch.from_numpy(env.view_latents(flat)).to(dtype)
+        src = env.view_latents(flat) if joint_views is None else np.concatenate(list(joint_views))
+        views[torch.from_numpy(mask)] = torch.from_numpy(src).to(dtype)
     match = None
     if matches is not None:
         m = np.zeros((b, c, matches[0].shape[1]), dtype=np.float32)

@@ -65,6 +65,15 @@ def score_predictions(split: str, predictions: list[dict], episodes: list[Episod
     return score_trajectories(split, trajectories, episodes, data)
 
 
+class JointOptions(NamedTuple):
+    """What a rollout reads: `latents` None = as the checkpoint was trained, "decoupled" (the store) or "joint"
+    (`policy.joint`, from the store's image source `images` and its frozen VLM, found in `backbone_path`)."""
+
+    latents: str | None = None
+    images: str = "demo"
+    backbone_path: Path | None = None
+
+
 class OpenedCheckpoint(NamedTuple):
     model: Policy  # in eval mode
     meta: CheckpointMeta
@@ -80,15 +89,23 @@ def open_checkpoint(
     split: str,
     blind: bool | None = None,
     limit: int = 0,
+    joint: JointOptions | None = None,
 ) -> OpenedCheckpoint:
     """A checkpoint with the store it must fit and the split's episodes, ready for greedy rollouts; every bad input
-    is an InputError. `blind` None = as trained; `limit` > 0 keeps the first `limit` episodes."""
+    is an InputError. `blind` None = as trained; `limit` > 0 keeps the first `limit` episodes; `joint` None = the
+    latents it was trained on, read from the store's image source `demo`."""
     latents = LatentStore(store)
     latents.require_split(split)
     model, meta = load_policy(checkpoint, latents)
     data = DataDir(data_dir)
     episodes = data.episodes(split)[: limit or None]
-    env = NavEnv(data, latents, blind=meta.train.blind if blind is None else blind)
+    joint = joint or JointOptions()
+    encoder = None
+    if (joint.latents or meta.train.latents) == "joint":
+        from policy.joint import JointEncoder
+
+        encoder = JointEncoder.open(latents, data_dir, joint.images, joint.backbone_path)
+    env = NavEnv(data, latents, blind=meta.train.blind if blind is None else blind, joint=encoder)
     return OpenedCheckpoint(model.eval(), meta, data, episodes, env)
 
 
@@ -101,14 +118,21 @@ def evaluate_checkpoint(
     out_dir: str | Path | None = None,
     batch_size: int = 16,
     limit: int = 0,
+    joint: JointOptions | None = None,
+    stats: dict | None = None,
 ) -> Report | None:
     """Greedy rollouts of a checkpoint over `split`; writes `{split}_predictions.json` and `{split}_metrics.json`
     into `out_dir` when given. `blind` None = as trained (`TrainConfig.blind`). `limit` > 0 keeps the first
-    `limit` episodes. A split without ground truth (R2R test) gets predictions only: the report is None."""
-    model, meta, data, episodes, env = open_checkpoint(checkpoint, store, data_dir, split, blind, limit)
+    `limit` episodes. A split without ground truth (R2R test) gets predictions only: the report is None. `stats`,
+    when given, receives the latents read and, for joint latents, the frozen VLM's seconds and decisions."""
+    model, meta, data, episodes, env = open_checkpoint(checkpoint, store, data_dir, split, blind, limit, joint)
     train = meta.train
     preds = predict(model, env, episodes, batch_size=batch_size, bf16=train.bf16, max_steps=train.max_steps)
     report = score_predictions(split, preds, episodes, data) if has_ground_truth(episodes) else None
+    if stats is not None:
+        stats["latents"] = "decoupled" if env.joint is None else "joint"
+        if env.joint is not None:
+            stats.update(vlm_seconds=env.joint.seconds, vlm_decisions=env.joint.decisions)
     if out_dir is not None:
         out = Path(out_dir)
         atomic_write_json(out / f"{split}_predictions.json", preds, indent=None)
@@ -117,7 +141,9 @@ def evaluate_checkpoint(
     return report
 
 
-def evaluate_checkpoint_job(checkpoint, store, data_dir, split: str, blind: bool | None = None, output=None) -> str:
+def evaluate_checkpoint_job(
+    checkpoint, store, data_dir, split: str, blind: bool | None = None, output=None, joint: JointOptions | None = None
+) -> str:
     """`navgpt2 evaluate --checkpoint`: predictions and metrics beside `output` (else beside the checkpoint),
     the metrics JSON also at `output` when given; an `output` that is the checkpoint or lies in the store or the
     data dir's inputs is refused before the rollout (`check_output_file`), and so is an `output` for a split
@@ -131,8 +157,14 @@ def evaluate_checkpoint_job(checkpoint, store, data_dir, split: str, blind: bool
         check_output_file(output, [checkpoint], dirs)
     for name in (f"{split}_predictions.json", f"{split}_metrics.json"):  # beside the checkpoint too
         check_output_file(out_dir / name, [checkpoint], dirs)
-    report = evaluate_checkpoint(checkpoint, store, data_dir, split, blind=blind, out_dir=out_dir)
+    stats: dict = {}
+    report = evaluate_checkpoint(
+        checkpoint, store, data_dir, split, blind=blind, out_dir=out_dir, joint=joint, stats=stats
+    )
     head = f"predictions -> {out_dir / f'{split}_predictions.json'}"
+    if stats.get("vlm_decisions"):
+        per = 1e3 * stats["vlm_seconds"] / stats["vlm_decisions"]
+        head += f"\njoint latents: {stats['vlm_seconds']:.1f} s in the frozen VLM, {per:.1f} ms per decision"
     if report is None:
         return f"{head}\nsplit {split} has no ground truth: predictions written, not scored"
     if output is not None:

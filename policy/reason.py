@@ -46,6 +46,7 @@ class ReasonConfig:
     max_new_tokens: int = 256  # official generation default
     length_penalty: float = 1.0  # official generation default
     out: Path | None = None  # HTML/PNG/JSONL here
+    latents: str | None = None  # the rollout's: "decoupled" | "joint" (policy.joint); None = as trained
 
     def __post_init__(self) -> None:
         for name in ("num_beams", "max_new_tokens"):
@@ -170,10 +171,18 @@ def run_reason(
     model, meta = load_policy(cfg.checkpoint, store)
     chosen_eps = _episodes(data, store, instr_ids, split, limit)
     backbone = cfg.backbone or store.manifest.get("backbone", {}).get("name", "tiny")
-    vlm = vlm_mod.FrozenVLM.from_preset(backbone, cfg.backbone_path)
+    joint = None
+    if (cfg.latents or meta.train.latents) == "joint":  # the store's frozen VLM and images, checked
+        from policy.joint import JointEncoder
+
+        joint = JointEncoder.open(store, cfg.data_dir, cfg.images, cfg.backbone_path)
+    if joint is not None and cfg.backbone is None:
+        vlm = joint.vlm  # the same model: load it once
+    else:
+        vlm = vlm_mod.FrozenVLM.from_preset(backbone, cfg.backbone_path)
     source = make_source(cfg.images, cfg.data_dir)
     gen = GenerationConfig(cfg.num_beams, cfg.repetition_penalty, cfg.max_new_tokens, cfg.length_penalty)
-    env = NavEnv(data, store, blind=meta.train.blind)
+    env = NavEnv(data, store, blind=meta.train.blind, joint=joint)
     labeller = None
     if (Path(cfg.data_dir) / "world").is_dir():  # a demo world: its labels say where each candidate leads
         from pipeline.demo.captions import DemoLabeller

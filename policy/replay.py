@@ -14,9 +14,18 @@ from torch import Tensor
 
 from pipeline.r2r.annotations import Episode
 from pipeline.store.latents import N_QUERY
+from pipeline.vlm.joint import JointLatents
 from policy.batch import LOC_DIM, GraphBatch, LocalBatch, PanoramaBatch
 from policy.env import NavEnv
-from policy.features import CAND_BUCKET, NODE_BUCKET, autocast_context, instruction_batch, node_embeddings, round_up
+from policy.features import (
+    CAND_BUCKET,
+    NODE_BUCKET,
+    autocast_context,
+    instruction_batch,
+    instruction_batch_of,
+    node_embeddings,
+    round_up,
+)
 from policy.variants import Policy
 
 
@@ -39,6 +48,7 @@ class DecisionLog:
         "dists",
         "cand_node",
         "labels",
+        "joint",
     )
 
     def __init__(self) -> None:
@@ -53,6 +63,7 @@ class DecisionLog:
         self.cand_node: list[np.ndarray] = []  # [c_s] graph-batch node (1 + map index) of each candidate
         self.recipe: list[list[tuple[int, int, int, float]]] = []  # (node j, decision s', candidate c', weight)
         self.labels: list[int] = []
+        self.joint: list[JointLatents] = []  # `--latents joint`: the decision's instruction and candidate latents
         self.viewpoint: list[str] = []  # where the agent stood
         self.view_index: list[int] = []  # the view it faced
         self.chosen: list[str | None] = []  # the node it chose (None = STOP or episode end)
@@ -131,9 +142,11 @@ def replay_loss(
         wts[z] = 1.0 if weights is None else float(weights[s])
     recipe = log.recipe_indices(range(len(log)), lambda s, j: int(slot[s]) * k + j, lambda s, c2: int(slot[s]) * c + c2)
     views = torch.zeros(n_dec, c, N_QUERY, d, dtype=dtype)
-    rows = np.concatenate([log.cand_rows[s] for s in np.argsort(slot, kind="stable")])
+    order = np.argsort(slot, kind="stable")
+    rows = np.concatenate([log.cand_rows[s] for s in order])
     if len(rows) and not env.blind:
-        views[torch.from_numpy(cmask)] = torch.from_numpy(env.view_latents(rows)).to(dtype)
+        src = np.concatenate([log.joint[s].views for s in order]) if log.joint else env.view_latents(rows)
+        views[torch.from_numpy(cmask)] = torch.from_numpy(src).to(dtype)
     with autocast_context(bf16)():
         match_t = None if match is None else torch.from_numpy(match)
         pano = PanoramaBatch(views, torch.from_numpy(loc), torch.from_numpy(cmask), match_t)
@@ -142,7 +155,13 @@ def replay_loss(
         embeds = torch.cat([nodes.new_zeros(n_dec, 1, h), nodes.view(n_dec, k, h)], dim=1)
         tensors = (step_ids, pos, node_mask, action_mask, dists)
         graph = GraphBatch(embeds, *(torch.from_numpy(x) for x in tensors))
-        memory = model.encode_instruction(instruction_batch(env, episodes, dtype))
+        if log.joint:  # one memory per slot: each decision's own joint instruction latents
+            lat = [np.zeros((1, d), np.float16)] * n_dec  # empty slots weigh 0; a row needs one real token
+            for s in range(len(log)):
+                lat[int(slot[s])] = log.joint[s].instruction
+            memory = model.encode_instruction(instruction_batch_of(lat, d, dtype))
+        else:
+            memory = model.encode_instruction(instruction_batch(env, episodes, dtype))
         local = None
         if model.cfg.dynamic_fusion:
             local = LocalBatch(cand, torch.from_numpy(cmask), torch.from_numpy(cand_node))

@@ -39,6 +39,8 @@ from policy.features import (
     graph_batch,
     graph_features,
     instruction_batch,
+    instruction_batch_of,
+    joint_matches,
     matches,
     node_embeddings,
     observations,
@@ -132,21 +134,27 @@ class _InlineScorer:
 
     def __init__(self, model: Policy, env: NavEnv, episodes: list[Episode], dtype, view_cache) -> None:
         self.model, self.env, self.dtype, self.view_cache = model, env, dtype, view_cache
-        self.memory = model.encode_instruction(instruction_batch(env, episodes, dtype))
+        self.memory = None  # joint latents: a memory per decision, encoded at each step
+        if env.joint is None:
+            self.memory = model.encode_instruction(instruction_batch(env, episodes, dtype))
         self.mem, self.mem_rows = self.memory, list(range(len(episodes)))
         self.cands = _RowTable()
         self.first_row: list[int] = []  # per logged decision: its first candidate's row in `cands`
 
-    def __call__(self, run, sts, rows, locs, match, feats, k: int, log: DecisionLog) -> tuple[Tensor, Tensor]:
-        """Logits [len(run), 1 + k] and action mask of the decisions just logged (the last len(run) of `log`)."""
+    def __call__(
+        self, run, sts, rows, locs, match, feats, k: int, log: DecisionLog, joint=None
+    ) -> tuple[Tensor, Tensor]:
+        """Logits [len(run), 1 + k] and action mask of the decisions just logged (the last len(run) of `log`);
+        `joint`: their joint latents (`--latents joint`)."""
         model, h = self.model, self.model.cfg.hidden
         # the views' token merge comes from the cache when there is one (it reads only the rows it has not seen);
         # a match-only policy merges no view, so neither path reads the latent batch then
         merged = None
-        if self.view_cache is not None and not model.cfg.match_only:
+        if self.view_cache is not None and not model.cfg.match_only and joint is None:
             merged = self.view_cache.merged(model, self.env, np.concatenate(rows), self.dtype)
         with_views = merged is None and not model.cfg.match_only
-        pano = panorama_batch(self.env, rows, locs, self.dtype, match, with_views=with_views)
+        joint_views = None if joint is None else [j.views for j in joint]
+        pano = panorama_batch(self.env, rows, locs, self.dtype, match, with_views=with_views, joint_views=joint_views)
         cand = model.encode_panorama(pano, merged).float()  # [r, C, H]
         r, c = cand.shape[:2]
         first = self.cands.append(cand.reshape(r * c, h))
@@ -157,7 +165,10 @@ class _InlineScorer:
         )
         nodes = node_embeddings(self.cands.rows, recipe, r * k).view(r, k, h)
         graph = graph_batch(feats, [st.gmap.distances for st in sts], nodes)
-        if self.mem_rows != run:
+        if joint is not None:
+            lat = [j.instruction for j in joint]
+            self.mem = model.encode_instruction(instruction_batch_of(lat, self.env.store.d_model, self.dtype))
+        elif self.mem_rows != run:
             # the running episodes' instruction memory, re-gathered only when an episode has ended since the
             # last step (the gather copies every layer's keys/values)
             self.mem, self.mem_rows = self.memory.select(torch.tensor(run)), run
@@ -170,7 +181,7 @@ class _InlineScorer:
         return model.score_nodes(graph, self.mem, local).float(), graph.action_mask
 
 
-def _log(log: DecisionLog, recipes, run, sts, cands, rows, locs, match, feats, labels) -> None:
+def _log(log: DecisionLog, recipes, run, sts, cands, rows, locs, match, feats, labels, joint) -> None:
     """Append this step's decisions, with the node recipes: a visited node is the mean of its candidates now
     (rewritten at each visit); a ghost node the mean of every observation of it so far (DUET `update_node_embed`)."""
     s0 = len(log)
@@ -185,6 +196,8 @@ def _log(log: DecisionLog, recipes, run, sts, cands, rows, locs, match, feats, l
         log.cand_loc.append(locs[j])
         if match is not None:
             log.cand_match.append(match[j])
+        if joint is not None:
+            log.joint.append(joint[j])
         log.step_ids.append(feats[j][0])
         log.pos.append(feats[j][1])
         log.action_mask.append(feats[j][2])
@@ -247,15 +260,16 @@ def _collect(model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, ex
             cs, _ = env.candidates(st.episode.scan, st.viewpoint)
             st.gmap.observe(st.viewpoint, t, [c.viewpoint for c in cs], [c.distance_m for c in cs])
         cands, rows, locs = observations(env, sts)
-        match = matches(env, sts, rows, t, model.cfg)
+        joint = None if env.joint is None else env.joint.step(sts, cands, blind=env.blind)
+        match = matches(env, sts, rows, t, model.cfg) if joint is None else joint_matches(joint, t, model.cfg)
         k = round_up(max(len(st.gmap.nodes) for st in sts), NODE_BUCKET)
         feats = [graph_features(st) for st in sts]
         labels = [expert_action(st, st.gmap.nodes) for st in sts]
-        _log(log, recipes, run, sts, cands, rows, locs, match, feats, labels)
+        _log(log, recipes, run, sts, cands, rows, locs, match, feats, labels, joint)
         decisions += len(run)
         probs = action_mask = None
         if scorer is not None:
-            logits, action_mask = scorer(run, sts, rows, locs, match, feats, k, log)
+            logits, action_mask = scorer(run, sts, rows, locs, match, feats, k, log, joint)
             probs = logits.softmax(-1)
             log.inline_ce.extend(F.cross_entropy(logits, torch.tensor(labels), reduction="none").tolist())
         actions = _actions(feedback, labels, probs, action_mask, expl_max_ratio, expert_mix)

@@ -160,6 +160,8 @@ class TrainSummary:
     best_iteration: int
     best_metrics: dict[str, dict[str, float]]  # split -> metrics at the best checkpoint
     final_metrics: dict[str, dict[str, float]] = field(default_factory=dict)
+    vlm_seconds: float = 0.0  # `--latents joint`: time in the frozen VLM (training and evaluations)
+    vlm_decisions: int = 0  # `--latents joint`: decisions it encoded
 
     def table(self) -> str:
         lines = [
@@ -170,6 +172,9 @@ class TrainSummary:
         ]
         for split, m in self.best_metrics.items():
             lines.append(f"{split:<12}" + "".join(f"{m[k]:>8.2f}" for k in METRIC_KEYS))
+        if self.vlm_decisions:
+            per = 1e3 * self.vlm_seconds / self.vlm_decisions
+            lines.append(f"joint latents: {self.vlm_seconds:.1f} s in the frozen VLM, {per:.1f} ms per decision")
         return "\n".join(lines)
 
 
@@ -228,9 +233,17 @@ def _progress(enabled: bool, total: int, done: int):
 
 
 def train_policy(
-    cfg: TrainConfig, store: Path, data_dir: Path, out: Path, resume: bool = False, progress: bool = True
+    cfg: TrainConfig,
+    store: Path,
+    data_dir: Path,
+    out: Path,
+    resume: bool = False,
+    progress: bool = True,
+    images: str = "demo",
+    backbone_path: Path | None = None,
 ) -> TrainSummary:
-    """Train into run directory `out` (see the module docstring); `resume` continues from out/last.*."""
+    """Train into run directory `out` (see the module docstring); `resume` continues from out/last.*. `images`
+    and `backbone_path`: where `cfg.latents == "joint"` finds the store's image source and frozen VLM."""
     _threads(cfg)
     data, latents, out = DataDir(data_dir), LatentStore(store), Path(out)
     if cfg.policy.n_query != latents.n_query:  # it used to fail inside the first rollout
@@ -247,7 +260,12 @@ def train_policy(
         require_ground_truth(aug_eps, cfg.aug_path, "trained on")
     if cfg.aug_path:
         _check_instructions(latents, aug_eps, cfg.aug_path)
-    env = NavEnv(data, latents, blind=cfg.blind)
+    joint = None
+    if cfg.latents == "joint":
+        from policy.joint import JointEncoder
+
+        joint = JointEncoder.open(latents, data_dir, images, backbone_path)
+    env = NavEnv(data, latents, blind=cfg.blind, joint=joint)
     torch.manual_seed(cfg.seed)
     model = build_policy(cfg.policy, latents.d_model).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
@@ -312,4 +330,6 @@ def _train_loop(cfg, out, latents, data, env, model, opt, loop, train_eps, aug_e
         best_iteration=loop["best_iteration"],
         best_metrics=loop["best_metrics"],
         final_metrics=final_metrics,
+        vlm_seconds=env.joint.seconds if env.joint is not None else 0.0,
+        vlm_decisions=env.joint.decisions if env.joint is not None else 0,
     )

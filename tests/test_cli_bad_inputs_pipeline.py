@@ -501,6 +501,12 @@ def _(root, bb):
     return c._replace(args=[*c.args, "--blind"], bad="--blind")
 
 
+@case("cli_evaluate_latents_with_predictions")
+def _(root, bb):
+    c = _preds(root, GT, "goes with --checkpoint")
+    return c._replace(args=[*c.args, "--latents", "joint"], bad="--latents")
+
+
 @case("conn_is_a_fifo")
 def _(root, bb):
     data = _line(root)

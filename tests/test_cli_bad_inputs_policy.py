@@ -711,6 +711,17 @@ def _(root, request):
     return _train(root, "--set lr", "given twice", "--set", "lr=0.1", "--set", "lr=0.2")
 
 
+@case("train_latents_unknown")
+def _(root, request):
+    return _train(root, "latents", "expected one of decoupled, joint, got 'mixed'", "--latents", "mixed")
+
+
+@case("eval_latents_joint_on_a_store_of_no_backbone")  # a synthetic store: no frozen VLM to re-encode with
+def _(root, request):
+    c = _eval(root, "store", r"backbone 'synthetic', neither a preset nor a backbone directory here.*--backbone-path")
+    return c._replace(args=[*c.args, "--latents", "joint"])
+
+
 # ---------------------------------------------------------------- reason
 
 

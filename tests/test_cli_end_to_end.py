@@ -188,3 +188,25 @@ def test_reason_takes_an_imported_official_qformer(pipeline_run, tmp_path):
     out = _ok("reason", *args, "--set", "num_beams=1", "--set", "max_new_tokens=4", "--out", str(tmp_path / "r"))
     steps = [json.loads(x) for x in (tmp_path / "r" / "reasoning.jsonl").read_text().splitlines()]
     assert steps and all(s["step"] == i for i, s in enumerate(steps)) and "\n1 episodes, " in out
+
+
+def test_joint_latents_train_evaluate_and_reason_through_the_cli(pipeline_run, tmp_path):
+    """`--latents joint` through the CLI: a policy trained on the joint prompt's latents, evaluated as trained,
+    and explained by `reason` from a rollout on the same latents."""
+    world, store, backbone = (str(pipeline_run[k]) for k in ("world", "store", "backbone"))
+    preset = tmp_path / "preset.json"
+    preset.write_text(json.dumps({**TINY_POLICY, "iterations": 2, "eval_every": 2, "eval_limit": 4}))
+    run = tmp_path / "run"
+    common = ["--store", store, "--data-dir", world, "--backbone-path", backbone]
+    out = _ok("train-policy", *common, "--out", str(run), "--preset", str(preset), "--latents", "joint")
+    assert "ms per decision" in out
+    assert json.loads((run / "config.json").read_text())["train"]["latents"] == "joint"
+    ckpt = ["--checkpoint", str(run / "best.safetensors"), "--split", "val_unseen"]
+    as_trained = _ok("evaluate", *common, *ckpt)
+    assert "joint latents:" in as_trained  # read as trained, without --latents
+    decoupled = _ok("evaluate", *common, *ckpt, "--latents", "decoupled")
+    assert "joint latents:" not in decoupled and "val_unseen" in decoupled
+    ep = json.loads((Path(world) / "annotations" / "R2R_val_unseen.json").read_text())[0]
+    out = _ok("reason", *common, "--episode", f"{ep['path_id']}_0", "--checkpoint", str(run / "best.safetensors"),
+              "--set", "num_beams=1", "--set", "max_new_tokens=4")  # fmt: skip
+    assert "agreement" in out
