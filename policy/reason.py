@@ -25,6 +25,7 @@ from pipeline.r2r.predictions import flatten_trajectory
 from pipeline.r2r.scoring import score_trajectories
 from pipeline.store.latents import LatentStore
 from policy.checkpoint import load_policy
+from policy.config import LATENTS
 from policy.env import NavEnv
 from policy.rollout import rollout
 
@@ -53,6 +54,8 @@ class ReasonConfig:
             check_int(getattr(self, name), WHERE, name, 1)
         check_number(self.repetition_penalty, WHERE, "repetition_penalty", "a positive number", low_open=True)
         check_number(self.length_penalty, WHERE, "length_penalty", "a number", -math.inf)
+        if self.latents not in (None, *LATENTS):
+            raise InputError(WHERE, f"expected one of {', '.join(LATENTS)}, got {self.latents!r}", field="latents")
 
 
 @dataclass

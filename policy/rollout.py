@@ -9,7 +9,9 @@ loss, when asked for, is the log replayed in one batched pass (`policy.replay`).
   probability 1 - `expl_max_ratio`;
   both take the expert's action instead with probability `expert_mix` (DAgger's beta, Ross et al. 2011);
 - "argmax": greedy evaluation.
-Every mode labels each decision with `policy.env.expert_action` (DUET's rule).
+Every mode labels each decision with `policy.env.expert_action` (DUET's rule). With joint latents (`NavEnv.joint`,
+`--latents joint`) each step first encodes its decisions' joint prompts, teacher forcing included, and the log
+keeps them for the loss pass.
 
 "teacher" and "sample" rollouts end when the agent stands at the goal (DUET: `a_t_stop` is "at the goal", not
 the predicted STOP; a sampled STOP elsewhere is a step without moving). "expl_sample" and evaluation end on the
