@@ -274,7 +274,7 @@ def reason(
     from policy.reason import ReasonConfig, run_reason
 
     paths = dict(checkpoint=checkpoint, store=store, data_dir=data_dir, backbone_path=backbone_path, out=out)
-    cfg = from_cli(ReasonConfig, set_, backbone=backbone, images=images, latents=check_latents(latents), **paths)
+    cfg = from_cli(ReasonConfig, set_, backbone=backbone, images=images, latents=latents, **paths)
     typer.echo(run_reason(cfg, instr_ids=episode, split=split, limit=limit, echo=typer.echo).summary())
 
 

@@ -20,7 +20,7 @@ from pipeline.r2r.graph import NavGraph
 from pipeline.store.latents import LatentStore
 from policy.byte_cache import ByteCache
 from policy.graph_map import GraphMap
-from policy.match import phrase_means, unit_rows
+from policy.match import text_units, view_units
 
 UNIT_CACHE_BYTES = 256 << 20  # per cache of NavEnv: the views' and the instructions' unit vectors
 
@@ -108,7 +108,7 @@ class NavEnv:
         missing = sorted({r for r in keys if r not in self._unit_views})
         fresh = {}
         if missing:
-            pooled = unit_rows(self.view_latents(np.asarray(missing)).astype(np.float32).mean(axis=1))
+            pooled = view_units(self.view_latents(np.asarray(missing)))
             fresh = {r: v.copy() for r, v in zip(missing, pooled, strict=True)}  # own rows: nbytes is what is kept
         out = np.stack([fresh[r] if r in fresh else self._unit_views.lookup(r) for r in keys])
         for r, v in fresh.items():
@@ -120,7 +120,7 @@ class NavEnv:
         over `window` tokens (`policy.match.phrase_means`), cached per instruction."""
         return self._unit_text.get(
             (ep.instr_id, window),
-            lambda: unit_rows(phrase_means(self.store.instruction_latents(ep.instr_id, ep.instruction), window)),
+            lambda: text_units(self.store.instruction_latents(ep.instr_id, ep.instruction), window),
         )
 
     def move(self, st: EpisodeState, target: str) -> None:

@@ -20,7 +20,7 @@ from pipeline.vlm.joint import JointLatents
 from policy.batch import LOC_DIM, POSE_DIM, GraphBatch, InstructionBatch, PanoramaBatch, location_features
 from policy.config import PolicyConfig
 from policy.env import EpisodeState, NavEnv
-from policy.match import match_features, phrase_means, unit_rows
+from policy.match import match_features, text_units, view_units
 
 CAND_BUCKET, NODE_BUCKET, TOKEN_BUCKET = 4, 8, 16
 
@@ -92,12 +92,7 @@ def joint_matches(joint: Sequence[JointLatents], step: int, cfg: PolicyConfig) -
     if not cfg.match_bins:
         return None
     return [
-        match_features(
-            unit_rows(j.views.astype(np.float32).mean(axis=1)),
-            unit_rows(phrase_means(j.instruction, cfg.match_window)),
-            step,
-            cfg.match_bins,
-        )
+        match_features(view_units(j.views), text_units(j.instruction, cfg.match_window), step, cfg.match_bins)
         for j in joint
     ]
 

@@ -21,8 +21,7 @@ import numpy as np
 import torch
 
 from pipeline.common.errors import InputError
-from pipeline.r2r.candidates import Candidate, viewpoint_candidates
-from pipeline.r2r.datadir import DataDir
+from pipeline.r2r.candidates import Candidate
 from pipeline.store.latents import LatentStore
 from pipeline.vlm.joint import JointLatents, joint_latents
 from policy.byte_cache import ByteCache
@@ -33,8 +32,8 @@ VIT_CACHE_BYTES = 2 << 30  # every demo-world viewpoint's ViT tokens at tiny wid
 class JointEncoder:
     """Joint-prompt latents of one decision step (`step`), with the time spent and decisions encoded so far."""
 
-    def __init__(self, vlm, source, data: DataDir, vit_cache_bytes: int = VIT_CACHE_BYTES) -> None:
-        self.vlm, self.source, self.data = vlm, source, data
+    def __init__(self, vlm, source, vit_cache_bytes: int = VIT_CACHE_BYTES) -> None:
+        self.vlm, self.source = vlm, source
         self._vit = ByteCache(vit_cache_bytes)
         self.seconds = 0.0  # in the frozen VLM (ViT, Q-former, LLM) and the image source
         self.decisions = 0
@@ -77,12 +76,12 @@ class JointEncoder:
             )
         dtype = torch.bfloat16 if store.manifest.get("compute_dtype") == "bf16" else torch.float32
         vlm = FrozenVLM.load(backbone_dir, dtype=dtype, name=name)
-        return cls(vlm, make_source(images, data_dir), DataDir(data_dir))
+        return cls(vlm, make_source(images, data_dir))
 
-    def _viewpoint_vit(self, scan: str, vp: str) -> tuple[list[int], np.ndarray]:
-        """The ViT tokens [n, 257, Dv] of every candidate view of a viewpoint (one fixed batch per viewpoint, so a
-        cache miss recomputes the same bits) and their view indices."""
-        ix = sorted({c.view_index for c in viewpoint_candidates(self.data.graph(scan), vp)})
+    def _viewpoint_vit(self, scan: str, vp: str, cands: list[Candidate]) -> tuple[list[int], np.ndarray]:
+        """The ViT tokens [n, 257, Dv] of the candidate views of a viewpoint (`cands`: all of its candidates; one
+        fixed batch per viewpoint, so a cache miss recomputes the same bits) and their view indices."""
+        ix = sorted({c.view_index for c in cands})
         feats = self._vit.lookup((scan, vp))
         if feats is None:
             batch = self.source.load(scan, vp, ix)
@@ -101,7 +100,7 @@ class JointEncoder:
         feats, texts = [], []
         if not blind:
             for st, cs in zip(states, cands, strict=True):
-                ix, vit = self._viewpoint_vit(st.episode.scan, st.viewpoint)
+                ix, vit = self._viewpoint_vit(st.episode.scan, st.viewpoint, cs)
                 feats.extend(vit[ix.index(c.view_index)] for c in cs)
                 texts.extend([st.episode.instruction] * len(cs))
         if feats:
@@ -116,3 +115,8 @@ class JointEncoder:
         self.seconds += time.perf_counter() - t0
         self.decisions += len(states)
         return out
+
+
+def cost_line(seconds: float, decisions: int) -> str:
+    """What the joint latents cost, for a command's summary."""
+    return f"joint latents: {seconds:.1f} s in the frozen VLM, {1e3 * seconds / decisions:.1f} ms per decision"

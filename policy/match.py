@@ -51,6 +51,16 @@ def unit_rows(x: np.ndarray) -> np.ndarray:
     return x / (np.linalg.norm(x, axis=-1, keepdims=True) + EPS)
 
 
+def view_units(latents: np.ndarray) -> np.ndarray:
+    """[n, Q, D] view latents -> [n, D] unit vectors of their means over the Q tokens: the view side of the match."""
+    return unit_rows(np.asarray(latents).astype(np.float32).mean(axis=1))
+
+
+def text_units(tokens: np.ndarray, window: int) -> np.ndarray:
+    """[L, D] instruction token latents -> [L, D] unit vectors of their `phrase_means`: the text side."""
+    return unit_rows(phrase_means(tokens, window))
+
+
 def phrase_means(tokens: np.ndarray, window: int) -> np.ndarray:
     """[L, D] float32: row j is the mean of rows lo..lo+window-1, lo = j - window // 2, clipped to the sequence
     (so the first and last rows average fewer tokens); window 1 returns the rows unchanged."""

@@ -124,15 +124,13 @@ def evaluate_checkpoint(
     """Greedy rollouts of a checkpoint over `split`; writes `{split}_predictions.json` and `{split}_metrics.json`
     into `out_dir` when given. `blind` None = as trained (`TrainConfig.blind`). `limit` > 0 keeps the first
     `limit` episodes. A split without ground truth (R2R test) gets predictions only: the report is None. `stats`,
-    when given, receives the latents read and, for joint latents, the frozen VLM's seconds and decisions."""
+    when given, receives the frozen VLM's seconds and decisions where the latents are joint."""
     model, meta, data, episodes, env = open_checkpoint(checkpoint, store, data_dir, split, blind, limit, joint)
     train = meta.train
     preds = predict(model, env, episodes, batch_size=batch_size, bf16=train.bf16, max_steps=train.max_steps)
     report = score_predictions(split, preds, episodes, data) if has_ground_truth(episodes) else None
-    if stats is not None:
-        stats["latents"] = "decoupled" if env.joint is None else "joint"
-        if env.joint is not None:
-            stats.update(vlm_seconds=env.joint.seconds, vlm_decisions=env.joint.decisions)
+    if stats is not None and env.joint is not None:
+        stats.update(vlm_seconds=env.joint.seconds, vlm_decisions=env.joint.decisions)
     if out_dir is not None:
         out = Path(out_dir)
         atomic_write_json(out / f"{split}_predictions.json", preds, indent=None)
@@ -163,8 +161,9 @@ def evaluate_checkpoint_job(
     )
     head = f"predictions -> {out_dir / f'{split}_predictions.json'}"
     if stats.get("vlm_decisions"):
-        per = 1e3 * stats["vlm_seconds"] / stats["vlm_decisions"]
-        head += f"\njoint latents: {stats['vlm_seconds']:.1f} s in the frozen VLM, {per:.1f} ms per decision"
+        from policy.joint import cost_line
+
+        head += "\n" + cost_line(stats["vlm_seconds"], stats["vlm_decisions"])
     if report is None:
         return f"{head}\nsplit {split} has no ground truth: predictions written, not scored"
     if output is not None:

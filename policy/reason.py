@@ -183,7 +183,7 @@ def run_reason(
         vlm = joint.vlm  # the same model: load it once
     else:
         vlm = vlm_mod.FrozenVLM.from_preset(backbone, cfg.backbone_path)
-    source = make_source(cfg.images, cfg.data_dir)
+    source = joint.source if joint is not None else make_source(cfg.images, cfg.data_dir)
     gen = GenerationConfig(cfg.num_beams, cfg.repetition_penalty, cfg.max_new_tokens, cfg.length_penalty)
     env = NavEnv(data, store, blind=meta.train.blind, joint=joint)
     labeller = None

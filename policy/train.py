@@ -173,8 +173,9 @@ class TrainSummary:
         for split, m in self.best_metrics.items():
             lines.append(f"{split:<12}" + "".join(f"{m[k]:>8.2f}" for k in METRIC_KEYS))
         if self.vlm_decisions:
-            per = 1e3 * self.vlm_seconds / self.vlm_decisions
-            lines.append(f"joint latents: {self.vlm_seconds:.1f} s in the frozen VLM, {per:.1f} ms per decision")
+            from policy.joint import cost_line
+
+            lines.append(cost_line(self.vlm_seconds, self.vlm_decisions))
         return "\n".join(lines)
 
 

@@ -35,8 +35,10 @@ def joint_world(tmp_path_factory, tiny_world, tiny_backbone):
     return DataDir(tiny_world), latents, encoder, tiny_backbone
 
 
-def _hidden_unpadded(vlm: FrozenVLM, instruction: str, tokens: torch.Tensor, rel: list[float]) -> torch.Tensor:
-    """The encoder's hidden states of one joint prompt, alone (no batch-mates, no padding): [T, d]."""
+def _hidden_unpadded(
+    vlm: FrozenVLM, instruction: str, tokens: torch.Tensor, rel: list[float]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The encoder's hidden states of one joint prompt, alone (no batch-mates, no padding): [T, d], and its ids."""
     ids = vlm.tokenizer(
         [prompts.navigation_prompt(instruction, rel, n_query=vlm.num_query_tokens)], return_tensors="pt"
     )
