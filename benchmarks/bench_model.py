@@ -86,6 +86,28 @@ def decision_loss(model: GASAPolicy, memory, pano: PanoramaBatch, g: dict[str, t
     return F.cross_entropy(logits, g["target"], reduction="sum") / B
 
 
+def batched_inputs(
+    pano: PanoramaBatch, g: dict[str, torch.Tensor], steps: int
+) -> tuple[PanoramaBatch, dict[str, torch.Tensor]]:
+    """The inputs of `steps` decisions of each of the B episodes as ONE batch of B * steps rows, episode-major."""
+    rep = lambda t: t.repeat_interleave(steps, 0)  # noqa: E731
+    return PanoramaBatch(*(None if t is None else rep(t) for t in pano)), {k: rep(v) for k, v in g.items()}
+
+
+def batched_loss(
+    model: GASAPolicy, instr: InstructionBatch, pano_s: PanoramaBatch, g_s: dict[str, torch.Tensor]
+) -> torch.Tensor:
+    """What training runs (policy/replay.py `replay_loss`): every decision of the B episodes in ONE forward,
+    cross-attention grouped per episode (`batched_inputs` rows)."""
+    cand = model.encode_panorama(pano_s)
+    nodes = torch.cat([cand.new_zeros(cand.shape[0], 1, cand.shape[-1]), cand, g_s["old_nodes"].to(cand.dtype)], 1)
+    graph = GraphBatch(
+        nodes, g_s["step_ids"], g_s["pos_features"], g_s["node_mask"], g_s["action_mask"], g_s["distances_m"]
+    )
+    logits = model.score_nodes(graph, model.encode_instruction(instr))
+    return F.cross_entropy(logits, g_s["target"], reduction="sum") / B
+
+
 def bench_config(attention: str, dtype: str, repeats: int, steps: int) -> dict[str, float]:
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
@@ -117,24 +139,14 @@ def bench_config(attention: str, dtype: str, repeats: int, steps: int) -> dict[s
         loss.backward()
         optimizer_step()
 
-    # what training runs now (policy/rollout.py decisions_loss): all `steps` decisions of the B episodes in ONE
-    # forward over B * steps rows, cross-attention grouped per episode; one backward, one clip + AdamW
-    rep = lambda t: t.repeat_interleave(steps, 0)  # noqa: E731  [B, ...] -> [B * steps, ...], episode-major
-    pano_s = PanoramaBatch(*(None if t is None else rep(t) for t in pano))  # match features are None here
-    g_s = {k: rep(v) for k, v in g.items()}
+    pano_s, g_s = batched_inputs(pano, g, steps)
 
-    def batched_loss() -> torch.Tensor:
-        cand = model.encode_panorama(pano_s)
-        nodes = torch.cat([cand.new_zeros(cand.shape[0], 1, cand.shape[-1]), cand, g_s["old_nodes"].to(cand.dtype)], 1)
-        graph = GraphBatch(
-            nodes, g_s["step_ids"], g_s["pos_features"], g_s["node_mask"], g_s["action_mask"], g_s["distances_m"]
-        )
-        logits = model.score_nodes(graph, model.encode_instruction(instr))
-        return F.cross_entropy(logits, g_s["target"], reduction="sum") / B
+    def batched() -> torch.Tensor:
+        return batched_loss(model, instr, pano_s, g_s)
 
     def bc_backward() -> None:  # a teacher-forcing (BC) rollout: the trajectory needs no model call
         with autocast():
-            loss = batched_loss()
+            loss = batched()
         loss.backward()
 
     def dagger_backward() -> None:  # a sampled (DAgger) rollout: `steps` no-grad decisions, then the batched pass

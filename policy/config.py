@@ -22,6 +22,7 @@ BEST_METRICS = ("SR", "OSR", "SPL", "nDTW", "sDTW", "CLS")  # of pipeline.r2r.me
 MODES = ("bc+dagger", "bc")
 LR_SCHEDULES = ("constant", "cosine")
 DAGGER_FEEDBACKS = ("sample", "expl_sample")
+DAGGER_LOSSES = ("inline", "replay")
 LATENTS = ("decoupled", "joint")  # what the policy reads: the store, or the joint prompt online (policy.joint)
 ABLATIONS = ("full", "no-policy")
 ATTENTION_KERNELS = ("math", "sdpa")
@@ -135,6 +136,10 @@ class TrainConfig:
     # with this probability and the policy's otherwise (0 = official: the policy's always), so its states stay
     # nearer the path; the labels are the expert's at every decision either way
     expert_mix: float = 0.0
+    # how the DAgger rollout's loss is computed: "inline" = from the forwards that chose its actions, kept for
+    # backward (official; one forward less per decision, memory grows with the rollout); "replay" = its log
+    # replayed in batched chunks of bounded memory (`policy.train.loss_chunks`; for large batches)
+    dagger_loss: str = "inline"
     max_steps: int = 15  # decisions per episode (max_action_len)
     eval_every: int = 2_500  # iterations between evaluations + checkpoints (official: 2500)
     eval_splits: tuple[str, ...] = ("val_seen", "val_unseen")  # splits evaluated greedily at each eval
@@ -194,6 +199,10 @@ class TrainConfig:
                 WHERE,
                 f"expected one of {', '.join(DAGGER_FEEDBACKS)}, got {self.dagger_feedback!r}",
                 field="dagger_feedback",
+            )
+        if self.dagger_loss not in DAGGER_LOSSES:
+            raise InputError(
+                WHERE, f"expected one of {', '.join(DAGGER_LOSSES)}, got {self.dagger_loss!r}", field="dagger_loss"
             )
         check_number(self.expl_max_ratio, WHERE, "expl_max_ratio", "a number in [0, 1]", 0.0, 1.0)
         check_number(self.expert_mix, WHERE, "expert_mix", "a probability in [0, 1]", 0.0, 1.0)
@@ -259,6 +268,7 @@ def saved_train_config(data: Any, source: str | Path) -> TrainConfig:
     if not isinstance(data, dict):
         raise InputError(source, "expected an object of TrainConfig fields", field="train_config")
     data = dict(data)
+    data.setdefault("dagger_loss", "replay")  # saved before the field existed: the only loss there was
     for name, value in RETIRED.items():
         if name in data and data.pop(name) != value:
             raise InputError(

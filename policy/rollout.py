@@ -1,7 +1,8 @@
 """Batched rollouts of the graph policy over cached latents: all B episodes of a batch decide together.
 
 A rollout steps every running episode up to `max_steps` times and logs each decision in a `DecisionLog`; the
-loss, when asked for, is the log replayed in one batched pass (`policy.replay`). The feedback mode says who acts:
+loss, when asked for, is the log replayed in one batched pass (`policy.replay`), or with `grad` the rollout's own
+forwards kept for backward (what the official code trains on). The feedback mode says who acts:
 
 - "teacher": the expert (behaviour cloning along the ground truth);
 - "sample": a sample from the policy (DAgger: the expert label is still the loss target);
@@ -85,42 +86,57 @@ def rollout(
     expl_max_ratio: float = 0.6,
     expert_mix: float = 0.0,
     view_cache: ViewEmbeddingCache | None = None,
+    grad: bool = False,
 ) -> RolloutResult:
     """Run one batch of episodes to the end (see the module docstring); `with_loss` defaults to training modes.
     `view_cache`: reuse the views' token merge across decisions and calls (eval mode only). `bf16` None = where
     bf16 is native (`pipeline.common.precision`).
+
+    `grad` (a mode in which the model chooses): the forwards that chose the actions keep their autograd graph and
+    `loss` is the sum of their cross-entropies, as the official rollout (one forward per decision, its dropout
+    draws the loss's); `with_loss` is then implied. The same function of the weights as the replay, without its
+    second forward (a sampled iteration at the official shapes: 27% fewer FLOPs), but the graph of every decision
+    stays alive until backward: memory grows with the rollout (the replay is chunked, `policy.train.loss_chunks`).
 
     The whole rollout runs inside ONE autocast region: autocast caches the bf16 copy of every weight for the
     region, so each weight is cast once per rollout (and its gradient copied back once), not at every step.
     """
     if feedback not in FEEDBACKS:
         raise ValueError(f"rollout: feedback must be one of {FEEDBACKS}, got {feedback!r}")
+    if grad and feedback == "teacher":
+        raise ValueError("rollout: grad=True needs a feedback in which the model chooses (teacher forcing runs none)")
     bf16 = bf16_is_fast() if bf16 is None else bf16
     with_loss = feedback != "argmax" if with_loss is None else with_loss
     with autocast_context(bf16)():
-        states, decisions, log = _collect(
-            model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, expert_mix, view_cache
+        states, decisions, log, inline = _collect(
+            model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, expert_mix, view_cache, grad
         )
-        loss = replay_loss(model, env, episodes, log, bf16) if with_loss else torch.zeros(())
+        replayed = with_loss and not grad
+        loss = replay_loss(model, env, episodes, log, bf16) if replayed else inline
     return RolloutResult(loss, states, decisions, log)
 
 
 class _RowTable:
-    """Rows appended step by step into one tensor, grown by doubling (concatenation would be quadratic)."""
+    """Rows appended step by step into one tensor, grown by doubling (concatenation would be quadratic). With
+    autograd on (`grad`), concatenated instead: in-place writes into a buffer that earlier steps read would tie
+    their backward to its later versions, and a rollout has at most `MAX_STEPS` appends."""
 
-    def __init__(self) -> None:
-        self.n = 0
+    def __init__(self, grad: bool = False) -> None:
+        self.n, self.grad = 0, grad
         self._rows: Tensor | None = None
 
     def append(self, x: Tensor) -> int:
         """Append [n, H] rows; returns the index of the first."""
         need = self.n + len(x)
-        if self._rows is None or need > len(self._rows):
+        if self.grad:
+            self._rows = x if self._rows is None else torch.cat([self._rows, x])
+        elif self._rows is None or need > len(self._rows):
             grown = x.new_empty(max(2 * need, 256), x.shape[1])
             if self._rows is not None:
                 grown[: self.n] = self._rows[: self.n]
             self._rows = grown
-        self._rows[self.n : need] = x
+        if not self.grad:
+            self._rows[self.n : need] = x
         first, self.n = self.n, need
         return first
 
@@ -131,16 +147,17 @@ class _RowTable:
 
 
 class _InlineScorer:
-    """The model's logits at each decision of a rollout, in collection order (no gradients): the candidates'
-    embeddings of every decision so far stay in one table, and `node_embeddings` reads the log's recipes."""
+    """The model's logits at each decision of a rollout, in collection order (with gradients where `_collect`
+    enables them): the candidates' embeddings of every decision so far stay in one table, and `node_embeddings`
+    reads the log's recipes."""
 
-    def __init__(self, model: Policy, env: NavEnv, episodes: list[Episode], dtype, view_cache) -> None:
+    def __init__(self, model: Policy, env: NavEnv, episodes: list[Episode], dtype, view_cache, grad: bool) -> None:
         self.model, self.env, self.dtype, self.view_cache = model, env, dtype, view_cache
         self.memory = None  # joint latents: a memory per decision, encoded at each step
         if env.joint is None:
             self.memory = model.encode_instruction(instruction_batch(env, episodes, dtype))
         self.mem, self.mem_rows = self.memory, list(range(len(episodes)))
-        self.cands = _RowTable()
+        self.cands = _RowTable(grad)
         self.first_row: list[int] = []  # per logged decision: its first candidate's row in `cands`
 
     def __call__(
@@ -242,17 +259,23 @@ def _end(env: NavEnv, st: EpisodeState, to_best_stop: bool = True) -> None:
             env.move(st, best)
 
 
-@torch.no_grad()
-def _collect(model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, expert_mix, view_cache):
-    """Step all episodes, logging each decision; the model is called only when it chooses (not "teacher")."""
+def _collect(model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, expert_mix, view_cache, grad):
+    """Step all episodes, logging each decision; the model is called only when it chooses (not "teacher").
+    Returns the states, the decisions taken, the log and (with `grad`) the summed cross-entropy of the logits."""
+    with torch.set_grad_enabled(grad):
+        return _collect_steps(model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, expert_mix, view_cache)
+
+
+def _collect_steps(model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, expert_mix, view_cache):
     training = feedback != "argmax"
     goal_stops = feedback in ("teacher", "sample")  # else the predicted STOP ends the episode
     dtype = torch.bfloat16 if bf16 else torch.float32
     states = env.reset(episodes)
     log = DecisionLog()
     recipes: list[dict[int, list[tuple[int, int]]]] = [{} for _ in states]  # per episode: node -> [(s', c')]
-    scorer = None if feedback == "teacher" else _InlineScorer(model, env, episodes, dtype, view_cache)
-    decisions = 0
+    grad = torch.is_grad_enabled()
+    scorer = None if feedback == "teacher" else _InlineScorer(model, env, episodes, dtype, view_cache, grad)
+    decisions, inline = 0, torch.zeros(())
     for t in range(max_steps):
         run = [i for i, st in enumerate(states) if not st.done]
         if not run:
@@ -272,8 +295,12 @@ def _collect(model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, ex
         probs = action_mask = None
         if scorer is not None:
             logits, action_mask = scorer(run, sts, rows, locs, match, feats, k, log, joint)
+            ce = F.cross_entropy(logits, torch.tensor(labels), reduction="none")
+            log.inline_ce.extend(ce.tolist())
+            if grad:
+                inline = inline + ce.sum()
+                logits = logits.detach()
             probs = logits.softmax(-1)
-            log.inline_ce.extend(F.cross_entropy(logits, torch.tensor(labels), reduction="none").tolist())
         actions = _actions(feedback, labels, probs, action_mask, expl_max_ratio, expert_mix)
         for j, st in enumerate(sts):
             log.viewpoint.append(st.viewpoint)
@@ -287,4 +314,4 @@ def _collect(model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, ex
                 _end(env, st, to_best_stop=not training)
             elif a > 0:
                 env.move(st, st.gmap.nodes[a - 1])
-    return states, decisions, log
+    return states, decisions, log, inline

@@ -119,22 +119,25 @@ def iteration_backward(
 ) -> tuple[float, int]:
     """Backward of one iteration's loss with bounded memory: collect both rollouts (`batches` = the BC batch,
     the DAgger batch), then replay their logs over `loss_chunks`, calling backward per chunk (the gradients add
-    up to those of the whole sum). Returns the loss value and the number of rollout episodes. `max_slots` None =
+    up to those of the whole sum); with `cfg.dagger_loss` "inline" the DAgger rollout's own forwards carry its
+    loss instead (`rollout(grad=True)`), and only the BC log is replayed. Returns the loss value and the number of rollout episodes. `max_slots` None =
     `loss_chunk_slots` of the width."""
     bc_eps, dagger_eps = batches
     max_slots = loss_chunk_slots(model.cfg.hidden) if max_slots is None else max_slots
     kw = {"max_steps": cfg.max_steps, "bf16": cfg.bf16, "with_loss": False}
     bc_log = rollout(model, env, bc_eps, "teacher", **kw).log
     terms = [(bc_eps, bc_log, 1.0 if cfg.mode == "bc" else cfg.bc_weight)]
-    if cfg.mode == "bc":
-        n = len(bc_eps)
-    else:
+    total, n = 0.0, len(bc_eps)
+    if cfg.mode != "bc":
         if cfg.official_loss:
             terms = []
-        log = dagger_rollout(model, env, dagger_eps, cfg, **kw).log
-        terms.append((dagger_eps, log, 1.0))
-        n = len(bc_eps) + len(dagger_eps)
-    total = 0.0
+        n += len(dagger_eps)
+        if cfg.dagger_loss == "inline":  # backward at once: its graph is freed before the BC replay builds one
+            loss = dagger_rollout(model, env, dagger_eps, cfg, **kw, grad=True).loss / len(dagger_eps)
+            loss.backward()
+            total += float(loss.detach())
+        else:
+            terms.append((dagger_eps, dagger_rollout(model, env, dagger_eps, cfg, **kw).log, 1.0))
     for eps, log, weight in terms:
         for lo, hi in loss_chunks(log, len(eps), max_slots):
             loss = replay_loss(model, env, eps[lo:hi], log.subset(lo, hi), cfg.bf16) * (weight / len(eps))

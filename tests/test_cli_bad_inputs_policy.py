@@ -716,6 +716,11 @@ def _(root, request):
     return _train(root, "latents", "expected one of decoupled, joint, got 'mixed'", "--latents", "mixed")
 
 
+@case("train_dagger_loss_unknown")
+def _(root, request):
+    return _train(root, "dagger_loss", "expected one of inline, replay, got 'both'", "--set", "dagger_loss=both")
+
+
 @case("eval_latents_joint_on_a_store_of_no_backbone")  # a synthetic store: no frozen VLM to re-encode with
 def _(root, request):
     c = _eval(root, "store", r"backbone 'synthetic', neither a preset nor a backbone directory here.*--backbone-path")

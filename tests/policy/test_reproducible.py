@@ -15,8 +15,9 @@ from pipeline.store.synthetic import write_random_store
 from policy.config import PolicyConfig, TrainConfig
 from policy.train import train_policy
 
-# sha256 (16 hex) of the weights below, seen on: AMD EPYC with AVX-512 + AVX512-BF16; AMD EPYC with AVX2 only
-GOLDEN = "1b7209100e11c71e"
+# sha256 (16 hex) of the weights below by DAgger loss, seen on: "replay": AMD EPYC with AVX-512 + AVX512-BF16,
+# AMD EPYC with AVX2 only; "inline" (the default since issue 37): AMD EPYC with AVX2 only
+GOLDEN = {"inline": "971f4866216504bf", "replay": "1b7209100e11c71e"}
 
 
 def _weights_hash(path) -> str:
@@ -29,15 +30,25 @@ def _weights_hash(path) -> str:
 
 
 @pytest.mark.skipif(numerics.mode() != "reproducible", reason="needs NAVGPT2_NUMERICS=reproducible (make test)")
-def test_a_fixed_run_has_the_golden_weights(grid_dir, tmp_path):
+@pytest.mark.parametrize("dagger_loss", sorted(GOLDEN))
+def test_a_fixed_run_has_the_golden_weights(grid_dir, tmp_path, dagger_loss):
     store = write_random_store(tmp_path / "store", grid_dir, ["train", "val_seen", "val_unseen"], d_model=16, seed=0)
     policy = PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2)
-    cfg = TrainConfig(iterations=4, batch_size=4, lr=1e-3, eval_every=4, eval_limit=4, threads=2, policy=policy)
+    cfg = TrainConfig(
+        iterations=4,
+        batch_size=4,
+        lr=1e-3,
+        eval_every=4,
+        eval_limit=4,
+        threads=2,
+        policy=policy,
+        dagger_loss=dagger_loss,
+    )
     train_policy(cfg, store, grid_dir, tmp_path / "run", progress=False)
     assert cfg.bf16 is False  # the reproducible mode's dtype
     record = numerics.record()
     assert record["aten_cpu_capability"] == "DEFAULT" and record["mkl_cbwr"] == "COMPATIBLE,STRICT", record
-    assert _weights_hash(tmp_path / "run" / "last.safetensors") == GOLDEN
+    assert _weights_hash(tmp_path / "run" / "last.safetensors") == GOLDEN[dagger_loss]
 
 
 def test_bad_mode_is_one_line_and_torch_first_is_refused(monkeypatch):

@@ -17,6 +17,7 @@ from policy.features import observations, panorama_batch
 from policy.match import match_features, phrase_means, unit_rows
 from policy.model import GASAPolicy
 from policy.predict import score_predictions
+from policy.replay import replay_loss
 from policy.rollout import _end, rollout
 from policy.view_cache import ViewEmbeddingCache
 
@@ -196,6 +197,36 @@ def test_batched_loss_pass_equals_the_sequential_decisions(world, variant):
     assert len(res.log) == res.decisions > len(eps)
     assert res.loss.item() == pytest.approx(sum(res.log.inline_ce), rel=1e-4)
     assert all(len(n) == len(r) and (n > 0).all() for n, r in zip(res.log.cand_node, res.log.cand_rows, strict=True))
+
+
+@pytest.mark.parametrize("variant", ["plain", "fusion"])
+def test_the_grad_rollout_trains_the_function_the_replay_trains(world, variant):
+    """rollout(grad=True) (the DAgger loss from the forwards that chose the actions) has the loss and the
+    gradients of the replay of its own log, dropout off; with dropout on its masks are the rollout's own."""
+    data, store, _ = world
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(TINY, dropout=0.0, feat_dropout=0.0, dynamic_fusion=variant == "fusion")
+    model = GASAPolicy(cfg, store.d_model).train()
+    eps = data.episodes("train")[:6]
+    env = NavEnv(data, store)
+    torch.manual_seed(1)
+    res = rollout(model, env, eps, "sample", bf16=False, grad=True)
+    assert res.loss.requires_grad and len(res.log) > len(eps)
+    res.loss.backward()
+    inline = {k: p.grad.clone() for k, p in model.named_parameters() if p.grad is not None}
+    model.zero_grad(set_to_none=True)
+    replayed = replay_loss(model, env, eps, res.log, bf16=False)
+    replayed.backward()
+    assert res.loss.item() == pytest.approx(replayed.item(), rel=1e-5)
+    assert inline.keys() == {k for k, p in model.named_parameters() if p.grad is not None}
+    # relative to the gradients' scale: sums in another order, and some entries (sprel.bias: a shift of every
+    # score of a softmax row) are cancellations near zero
+    scale = max(float(p.grad.abs().max()) for p in model.parameters() if p.grad is not None)
+    for k, g in inline.items():
+        diff = float((g - dict(model.named_parameters())[k].grad).abs().max())
+        assert diff <= 1e-5 * scale, (k, diff, scale)
+    with pytest.raises(ValueError, match="grad=True needs a feedback"):
+        rollout(model, env, eps, "teacher", grad=True)
 
 
 @pytest.mark.parametrize("window", [1, 3])
