@@ -187,13 +187,14 @@ def evaluate(
     latents: Annotated[str | None, opt("with --checkpoint: 'decoupled' or 'joint' (default: as trained)")] = None,
     images: JointImages = "demo",
     backbone_path: BackbonePath = None,
+    device: Annotated[str | None, opt("with --checkpoint: where the policy runs, cpu (default) or cuda")] = None,
 ) -> None:
     """Score a predictions file, or roll out a trained policy (--checkpoint), on a split; or check a submission."""
     if check_submission is not None:
         from pipeline.r2r.submission import check_submission_job
 
         given = {"--predictions": predictions, "--checkpoint": checkpoint, "--output": output, "--blind": blind}
-        given["--latents"] = latents
+        given["--latents"], given["--device"] = latents, device
         if bad := next((k for k, v in given.items() if v is not None), "--allow-partial" if allow_partial else None):
             raise InputError(bad, "does not go with --check-submission (it checks the file, it scores nothing)")
         typer.echo(check_submission_job(check_submission, data_dir, split, echo=typer.echo))
@@ -209,12 +210,13 @@ def evaluate(
         from policy.predict import JointOptions
 
         joint = JointOptions(check_latents(latents), images, backbone_path)
-        typer.echo(evaluate_checkpoint_job(checkpoint, store, data_dir, split, blind=blind, output=output, joint=joint))
+        job = evaluate_checkpoint_job(checkpoint, store, data_dir, split, blind, output, joint, device or "cpu")
+        typer.echo(job)
     else:
         from pipeline.r2r.scoring import evaluate_predictions_job
 
-        if blind is not None or latents is not None:
-            flag = "--blind" if blind is not None else "--latents"
+        given = {"--blind": blind, "--latents": latents, "--device": device}
+        if flag := next((k for k, v in given.items() if v is not None), None):
             raise InputError(flag, "goes with --checkpoint (a predictions file is scored as it is)")
 
         typer.echo(evaluate_predictions_job(predictions, data_dir, split, output=output, allow_partial=allow_partial))

@@ -8,9 +8,10 @@ the cached LLM latents, H = policy width.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import numpy as np
+import torch
 from torch import Tensor
 
 MAX_DIST_M = 30.0  # DUET graph_utils.MAX_DIST: distances are divided by 30 m
@@ -47,6 +48,14 @@ class LocalBatch(NamedTuple):
     cand_embeds: Tensor  # [B, C, H] output of encode_panorama for the current candidates
     cand_mask: Tensor  # [B, C] bool
     cand_node_index: Tensor  # [B, C] long: graph node index of each candidate (its ghost/visited node)
+
+
+Batch = TypeVar("Batch", InstructionBatch, PanoramaBatch, GraphBatch, LocalBatch)
+
+
+def to_device(batch: Batch, device: torch.device) -> Batch:
+    """`batch` with every tensor on `device`; a tensor already there is the same object (no copy on CPU)."""
+    return type(batch)(*(None if x is None else x.to(device) for x in batch))
 
 
 def relative_pose_features(

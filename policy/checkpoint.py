@@ -76,7 +76,7 @@ def save_weights(
 ) -> None:
     """The model's weights, plus `carried` tensors saved under `CARRIED` + name that no model reads (an imported
     official checkpoint's never-read keys, kept for export-official)."""
-    tensors = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     tensors |= {CARRIED + k: v.detach().contiguous() for k, v in (carried or {}).items()}
     atomic_write_bytes(path, st_save(tensors, metadata=_metadata(cfg, store, iteration, official)))
 
@@ -91,21 +91,34 @@ def save_checkpoint(
     loop_state: dict[str, Any],
 ) -> None:
     """last.safetensors, then last.opt.pt (weights, optimizer, RNG, `loop_state`): the training state is
-    complete in the second file alone, so resume never depends on the two writes both having happened."""
+    complete in the second file alone, so resume never depends on the two writes both having happened. Every
+    tensor is saved from a CPU copy (a CUDA run's files load on a machine without a GPU); a CUDA run also keeps
+    the GPU's RNG state (its dropout masks)."""
     save_weights(run_dir / LAST, model, cfg, store, iteration)
     buf = io.BytesIO()
-    model_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-    torch.save(
-        {
-            "iteration": iteration,
-            "model": model_state,
-            "optimizer": opt.state_dict(),
-            "torch_rng": torch.get_rng_state(),
-            "loop": loop_state,
-        },
-        buf,
-    )
+    model_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    state = {
+        "iteration": iteration,
+        "model": model_state,
+        "optimizer": _on_cpu(opt.state_dict()),
+        "torch_rng": torch.get_rng_state(),
+        "loop": loop_state,
+    }
+    if next(model.parameters()).is_cuda:
+        state["cuda_rng"] = torch.cuda.get_rng_state()
+    torch.save(state, buf)
     atomic_write_bytes(run_dir / OPT, buf.getvalue())
+
+
+def _on_cpu(x: Any) -> Any:
+    """`x` (an optimizer state dict: nested dicts and lists) with every tensor on the CPU (the same object there)."""
+    if isinstance(x, torch.Tensor):
+        return x.cpu()
+    if isinstance(x, dict):
+        return {k: _on_cpu(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_on_cpu(v) for v in x]
+    return x
 
 
 def write_config(run_dir: Path, cfg: TrainConfig, store: LatentStore) -> None:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.common.config import build, load
+from pipeline.common.device import DEVICES
 from pipeline.common.errors import InputError, check_bool, check_int, check_number
 from pipeline.common.precision import bf16_is_fast
 
@@ -154,6 +155,9 @@ class TrainConfig:
     # bf16 autocast for matmuls (fp32 master weights); default: where bf16 is native (AMX-BF16: ~7x faster than
     # fp32; emulated on plain AVX-512 it is ~3x slower), see pipeline.common.precision; the saved config keeps it
     bf16: bool = field(default_factory=bf16_is_fast)
+    # "cpu" | "cuda": where the policy trains and is evaluated during training (weights, batches, autocast); the
+    # actions are sampled on the CPU either way; on cuda set bf16=true (the default reads the CPU's flags)
+    device: str = "cpu"
     threads: int = 0  # torch threads (0 = OMP_NUM_THREADS if set, else every core this process may run on)
     policy: PolicyConfig = field(default_factory=PolicyConfig)  # the graph policy's architecture
 
@@ -185,6 +189,8 @@ class TrainConfig:
                     f"expected fewer than iterations ({self.iterations}) so the cosine has iterations to decay over, got {self.lr_decay_start!r}",
                     field="lr_decay_start",
                 )
+        if self.device not in DEVICES:  # a missing GPU is refused by train_policy: a cuda run still loads on a CPU
+            raise InputError(WHERE, f"expected one of {', '.join(DEVICES)}, got {self.device!r}", field="device")
         if self.latents not in LATENTS:
             raise InputError(WHERE, f"expected one of {', '.join(LATENTS)}, got {self.latents!r}", field="latents")
         if self.mode not in MODES:

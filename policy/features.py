@@ -11,41 +11,59 @@ from contextlib import AbstractContextManager, nullcontext
 
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from pipeline.r2r.annotations import Episode
 from pipeline.r2r.candidates import Candidate, view_heading_elevation
 from pipeline.store.latents import N_QUERY
 from pipeline.vlm.joint import JointLatents
-from policy.batch import LOC_DIM, POSE_DIM, GraphBatch, InstructionBatch, PanoramaBatch, location_features
+from policy.batch import (
+    LOC_DIM,
+    POSE_DIM,
+    GraphBatch,
+    InstructionBatch,
+    PanoramaBatch,
+    location_features,
+    to_device,
+)
 from policy.config import PolicyConfig
 from policy.env import EpisodeState, NavEnv
 from policy.match import match_features, text_units, view_units
 
 CAND_BUCKET, NODE_BUCKET, TOKEN_BUCKET = 4, 8, 16
+CPU = torch.device("cpu")
 
 
 def round_up(n: int, m: int) -> int:
     return max(m, -(-n // m) * m)
 
 
-def autocast_context(bf16: bool) -> Callable[[], AbstractContextManager]:
-    return (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else nullcontext
+def device_of(model: nn.Module) -> torch.device:
+    """Where the policy's weights live (`TrainConfig.device`, `evaluate --device`): its batches are built there."""
+    return next(model.parameters()).device
 
 
-def instruction_batch(env: NavEnv, episodes: list[Episode], dtype: torch.dtype) -> InstructionBatch:
-    return instruction_batch_of(env.instruction_latents(episodes), env.store.d_model, dtype)
+def autocast_context(bf16: bool, device_type: str = "cpu") -> Callable[[], AbstractContextManager]:
+    return (lambda: torch.autocast(device_type, dtype=torch.bfloat16)) if bf16 else nullcontext
 
 
-def instruction_batch_of(lat: Sequence[np.ndarray], d: int, dtype: torch.dtype) -> InstructionBatch:
-    """[L_i, d] latents (one per episode, or per decision with `--latents joint`), padded."""
+def instruction_batch(
+    env: NavEnv, episodes: list[Episode], dtype: torch.dtype, device: torch.device = CPU
+) -> InstructionBatch:
+    return instruction_batch_of(env.instruction_latents(episodes), env.store.d_model, dtype, device)
+
+
+def instruction_batch_of(
+    lat: Sequence[np.ndarray], d: int, dtype: torch.dtype, device: torch.device = CPU
+) -> InstructionBatch:
+    """[L_i, d] latents (one per episode, or per decision with `--latents joint`), padded, on `device`."""
     b, length = len(lat), round_up(max(len(x) for x in lat), TOKEN_BUCKET)
     out = np.zeros((b, length, d), dtype=np.float16)
     mask = np.zeros((b, length), dtype=bool)
     for i, x in enumerate(lat):
         out[i, : len(x)] = x
         mask[i, : len(x)] = True
-    return InstructionBatch(torch.from_numpy(out).to(dtype), torch.from_numpy(mask))
+    return to_device(InstructionBatch(torch.from_numpy(out).to(dtype), torch.from_numpy(mask)), device)
 
 
 def _locations(st: EpisodeState, node_ids: Sequence[str]) -> np.ndarray:
@@ -105,8 +123,9 @@ def panorama_batch(
     matches: list[np.ndarray] | None = None,
     with_views: bool = True,
     joint_views: Sequence[np.ndarray] | None = None,
+    device: torch.device = CPU,
 ) -> PanoramaBatch:
-    """The padded candidates of each decision. `with_views` False: no view latents are read (None), for a
+    """The padded candidates of each decision, on `device` (filled on the CPU, then copied there once). `with_views` False: no view latents are read (None), for a
     caller that brings `merge_views` itself (a `ViewEmbeddingCache`) or a match-only policy. `joint_views`: each
     decision's [c, Q, D] joint latents (`--latents joint`) instead of the store's rows."""
     b, c = len(rows), round_up(max(len(r) for r in rows), CAND_BUCKET)
@@ -126,7 +145,7 @@ def panorama_batch(
         for i, x in enumerate(matches):
             m[i, : len(x)] = x
         match = torch.from_numpy(m)
-    return PanoramaBatch(views, torch.from_numpy(loc), torch.from_numpy(mask), match)
+    return to_device(PanoramaBatch(views, torch.from_numpy(loc), torch.from_numpy(mask), match), device)
 
 
 def graph_features(st: EpisodeState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -145,7 +164,8 @@ def graph_features(st: EpisodeState) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
 
 def graph_batch(feats, dists: list[np.ndarray], node_embeds: Tensor) -> GraphBatch:
-    """[STOP] + graph-map nodes of every decision, padded to 1 + K; node_embeds [b, K, H]."""
+    """[STOP] + graph-map nodes of every decision, padded to 1 + K; node_embeds [b, K, H] (the batch goes to its
+    device)."""
     b, n = len(feats), 1 + node_embeds.shape[1]
     step_ids = np.zeros((b, n), dtype=np.int64)
     pos = np.zeros((b, n, LOC_DIM), dtype=np.float32)
@@ -158,7 +178,7 @@ def graph_batch(feats, dists: list[np.ndarray], node_embeds: Tensor) -> GraphBat
         dist[i, 1:k1, 1:k1] = dd
     embeds = torch.cat([node_embeds.new_zeros(b, 1, node_embeds.shape[-1]), node_embeds], dim=1)
     tensors = (step_ids, pos, node_mask, action_mask, dist)
-    return GraphBatch(embeds, *(torch.from_numpy(x) for x in tensors))
+    return GraphBatch(embeds, *(torch.from_numpy(x).to(embeds.device) for x in tensors))
 
 
 def node_embeddings(cands: Tensor, recipe: tuple[list[int], list[int], list[float]], n_nodes: int) -> Tensor:
@@ -173,5 +193,6 @@ def node_embeddings(cands: Tensor, recipe: tuple[list[int], list[int], list[floa
     nodes = cands.new_zeros(n_nodes, cands.shape[-1])
     if not tgt:
         return nodes
-    gathered = cands.index_select(0, torch.tensor(src)) * torch.tensor(w)[:, None]
-    return nodes.index_add(0, torch.tensor(tgt), gathered)
+    dev = cands.device
+    gathered = cands.index_select(0, torch.tensor(src, device=dev)) * torch.tensor(w, device=dev)[:, None]
+    return nodes.index_add(0, torch.tensor(tgt, device=dev), gathered)

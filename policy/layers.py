@@ -135,7 +135,7 @@ class Packing(NamedTuple):
         per = (self.rows // groups) * self.width  # padded positions per group
         group = self.index // per
         counts = torch.bincount(group, minlength=groups)
-        rank = torch.arange(len(self.index)) - (torch.cumsum(counts, 0) - counts)[group]
+        rank = torch.arange(len(self.index), device=self.index.device) - (torch.cumsum(counts, 0) - counts)[group]
         width = int(counts.max())
         return Packing(group * width + rank, groups, width)
 

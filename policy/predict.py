@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import torch
 
+from pipeline.common.device import require_device
 from pipeline.common.errors import InputError
 from pipeline.common.jsonio import atomic_write_json, check_output_file
 from pipeline.r2r.annotations import Episode, has_ground_truth
@@ -75,7 +76,7 @@ class JointOptions(NamedTuple):
 
 
 class OpenedCheckpoint(NamedTuple):
-    model: Policy  # in eval mode
+    model: Policy  # in eval mode, on the device asked for
     meta: CheckpointMeta
     data: DataDir
     episodes: list[Episode]
@@ -90,10 +91,12 @@ def open_checkpoint(
     blind: bool | None = None,
     limit: int = 0,
     joint: JointOptions | None = None,
+    device: str = "cpu",
 ) -> OpenedCheckpoint:
-    """A checkpoint with the store it must fit and the split's episodes, ready for greedy rollouts; every bad input
-    is an InputError. `blind` None = as trained; `limit` > 0 keeps the first `limit` episodes; `joint` None = the
-    latents it was trained on, read from the store's image source `demo`."""
+    """A checkpoint with the store it must fit and the split's episodes, ready for greedy rollouts on `device`;
+    every bad input is an InputError. `blind` None = as trained; `limit` > 0 keeps the first `limit` episodes;
+    `joint` None = the latents it was trained on, read from the store's image source `demo`."""
+    dev = require_device(device, "--device")
     latents = LatentStore(store)
     latents.require_split(split)
     model, meta = load_policy(checkpoint, latents)
@@ -106,7 +109,7 @@ def open_checkpoint(
 
         encoder = JointEncoder.open(latents, data_dir, joint.images, joint.backbone_path)
     env = NavEnv(data, latents, blind=meta.train.blind if blind is None else blind, joint=encoder)
-    return OpenedCheckpoint(model.eval(), meta, data, episodes, env)
+    return OpenedCheckpoint(model.to(dev).eval(), meta, data, episodes, env)
 
 
 def evaluate_checkpoint(
@@ -120,12 +123,15 @@ def evaluate_checkpoint(
     limit: int = 0,
     joint: JointOptions | None = None,
     stats: dict | None = None,
+    device: str = "cpu",
 ) -> Report | None:
     """Greedy rollouts of a checkpoint over `split`; writes `{split}_predictions.json` and `{split}_metrics.json`
     into `out_dir` when given. `blind` None = as trained (`TrainConfig.blind`). `limit` > 0 keeps the first
     `limit` episodes. A split without ground truth (R2R test) gets predictions only: the report is None. `stats`,
-    when given, receives the frozen VLM's seconds and decisions where the latents are joint."""
-    model, meta, data, episodes, env = open_checkpoint(checkpoint, store, data_dir, split, blind, limit, joint)
+    when given, receives the frozen VLM's seconds and decisions where the latents are joint. `device`: where the
+    policy runs ("cpu" | "cuda")."""
+    opened = open_checkpoint(checkpoint, store, data_dir, split, blind, limit, joint, device)
+    model, meta, data, episodes, env = opened
     train = meta.train
     preds = predict(model, env, episodes, batch_size=batch_size, bf16=train.bf16, max_steps=train.max_steps)
     report = score_predictions(split, preds, episodes, data) if has_ground_truth(episodes) else None
@@ -140,7 +146,14 @@ def evaluate_checkpoint(
 
 
 def evaluate_checkpoint_job(
-    checkpoint, store, data_dir, split: str, blind: bool | None = None, output=None, joint: JointOptions | None = None
+    checkpoint,
+    store,
+    data_dir,
+    split: str,
+    blind: bool | None = None,
+    output=None,
+    joint: JointOptions | None = None,
+    device: str = "cpu",
 ) -> str:
     """`navgpt2 evaluate --checkpoint`: predictions and metrics beside `output` (else beside the checkpoint),
     the metrics JSON also at `output` when given; an `output` that is the checkpoint or lies in the store or the
@@ -150,6 +163,7 @@ def evaluate_checkpoint_job(
     data = DataDir(data_dir)
     if output is not None and data.annotation_path(split).exists() and not has_ground_truth(data.episodes(split)):
         raise InputError(output, f"split {split!r} has no ground truth, so no metrics to write; leave out --output")
+    require_device(device, "--device")  # before any output is checked or written
     dirs = [store, Path(data_dir) / "connectivity", Path(data_dir) / "annotations"]
     if output is not None:
         check_output_file(output, [checkpoint], dirs)
@@ -157,7 +171,7 @@ def evaluate_checkpoint_job(
         check_output_file(out_dir / name, [checkpoint], dirs)
     stats: dict = {}
     report = evaluate_checkpoint(
-        checkpoint, store, data_dir, split, blind=blind, out_dir=out_dir, joint=joint, stats=stats
+        checkpoint, store, data_dir, split, blind=blind, out_dir=out_dir, joint=joint, stats=stats, device=device
     )
     head = f"predictions -> {out_dir / f'{split}_predictions.json'}"
     if stats.get("vlm_decisions"):

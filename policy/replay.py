@@ -15,12 +15,13 @@ from torch import Tensor
 from pipeline.r2r.annotations import Episode
 from pipeline.store.latents import N_QUERY
 from pipeline.vlm.joint import JointLatents
-from policy.batch import LOC_DIM, GraphBatch, LocalBatch, PanoramaBatch
+from policy.batch import LOC_DIM, GraphBatch, LocalBatch, PanoramaBatch, to_device
 from policy.env import NavEnv
 from policy.features import (
     CAND_BUCKET,
     NODE_BUCKET,
     autocast_context,
+    device_of,
     instruction_batch,
     instruction_batch_of,
     node_embeddings,
@@ -99,9 +100,11 @@ class DecisionLog:
 def replay_loss(
     model: Policy, env: NavEnv, episodes: list[Episode], log: DecisionLog, bf16: bool, weights=None
 ) -> Tensor:
-    """Sum over logged decisions of (weight x) cross-entropy against the expert label, in one batched forward."""
+    """Sum over logged decisions of (weight x) cross-entropy against the expert label, in one batched forward on
+    the model's device (the batch is filled on the CPU and copied there once)."""
     if not len(log):
         return torch.zeros(())
+    device = device_of(model)
     dtype = torch.bfloat16 if bf16 else torch.float32
     # slots episode-major, G per episode (G = most decisions of an episode): the cross-attention then reads each
     # episode's instruction memory once for all its decisions (layers.CrossAttention); empty slots weigh 0
@@ -147,24 +150,24 @@ def replay_loss(
     if len(rows) and not env.blind:
         src = np.concatenate([log.joint[s].views for s in order]) if log.joint else env.view_latents(rows)
         views[torch.from_numpy(cmask)] = torch.from_numpy(src).to(dtype)
-    with autocast_context(bf16)():
+    with autocast_context(bf16, device.type)():
         match_t = None if match is None else torch.from_numpy(match)
-        pano = PanoramaBatch(views, torch.from_numpy(loc), torch.from_numpy(cmask), match_t)
+        pano = to_device(PanoramaBatch(views, torch.from_numpy(loc), torch.from_numpy(cmask), match_t), device)
         cand = model.encode_panorama(pano).float()
         nodes = node_embeddings(cand.reshape(n_dec * c, h), recipe, n_dec * k)
         embeds = torch.cat([nodes.new_zeros(n_dec, 1, h), nodes.view(n_dec, k, h)], dim=1)
         tensors = (step_ids, pos, node_mask, action_mask, dists)
-        graph = GraphBatch(embeds, *(torch.from_numpy(x) for x in tensors))
+        graph = GraphBatch(embeds, *(torch.from_numpy(x).to(device) for x in tensors))
         if log.joint:  # one memory per slot: each decision's own joint instruction latents
             lat = [np.zeros((1, d), np.float16)] * n_dec  # empty slots weigh 0; a row needs one real token
             for s in range(len(log)):
                 lat[int(slot[s])] = log.joint[s].instruction
-            memory = model.encode_instruction(instruction_batch_of(lat, d, dtype))
+            memory = model.encode_instruction(instruction_batch_of(lat, d, dtype, device))
         else:
-            memory = model.encode_instruction(instruction_batch(env, episodes, dtype))
+            memory = model.encode_instruction(instruction_batch(env, episodes, dtype, device))
         local = None
         if model.cfg.dynamic_fusion:
-            local = LocalBatch(cand, torch.from_numpy(cmask), torch.from_numpy(cand_node))
+            local = LocalBatch(cand, pano.mask, torch.from_numpy(cand_node).to(device))
         logits = model.score_nodes(graph, memory, local).float()  # [B * G, 1 + K]
-    ce = F.cross_entropy(logits, torch.from_numpy(labels), reduction="none")  # [B * G]
-    return (ce * torch.from_numpy(wts)).sum()
+    ce = F.cross_entropy(logits, torch.from_numpy(labels).to(device), reduction="none")  # [B * G]
+    return (ce * torch.from_numpy(wts).to(device)).sum()

@@ -38,6 +38,7 @@ from policy.env import EpisodeState, NavEnv, expert_action
 from policy.features import (
     NODE_BUCKET,
     autocast_context,
+    device_of,
     graph_batch,
     graph_features,
     instruction_batch,
@@ -92,12 +93,14 @@ def rollout(
 
     The whole rollout runs inside ONE autocast region: autocast caches the bf16 copy of every weight for the
     region, so each weight is cast once per rollout (and its gradient copied back once), not at every step.
+    The model runs where its weights are (`device_of`); the actions are drawn on the CPU from scores copied back,
+    so one seed samples the same actions from the same scores on any device.
     """
     if feedback not in FEEDBACKS:
         raise ValueError(f"rollout: feedback must be one of {FEEDBACKS}, got {feedback!r}")
     bf16 = bf16_is_fast() if bf16 is None else bf16
     with_loss = feedback != "argmax" if with_loss is None else with_loss
-    with autocast_context(bf16)():
+    with autocast_context(bf16, device_of(model).type)():
         states, decisions, log = _collect(
             model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, expert_mix, view_cache
         )
@@ -136,9 +139,10 @@ class _InlineScorer:
 
     def __init__(self, model: Policy, env: NavEnv, episodes: list[Episode], dtype, view_cache) -> None:
         self.model, self.env, self.dtype, self.view_cache = model, env, dtype, view_cache
+        self.device = device_of(model)
         self.memory = None  # joint latents: a memory per decision, encoded at each step
         if env.joint is None:
-            self.memory = model.encode_instruction(instruction_batch(env, episodes, dtype))
+            self.memory = model.encode_instruction(instruction_batch(env, episodes, dtype, self.device))
         self.mem, self.mem_rows = self.memory, list(range(len(episodes)))
         self.cands = _RowTable()
         self.first_row: list[int] = []  # per logged decision: its first candidate's row in `cands`
@@ -146,8 +150,8 @@ class _InlineScorer:
     def __call__(
         self, run, sts, rows, locs, match, feats, k: int, log: DecisionLog, joint=None
     ) -> tuple[Tensor, Tensor]:
-        """Logits [len(run), 1 + k] and action mask of the decisions just logged (the last len(run) of `log`);
-        `joint`: their joint latents (`--latents joint`)."""
+        """Logits [len(run), 1 + k] and action mask of the decisions just logged (the last len(run) of `log`), on
+        the CPU; `joint`: their joint latents (`--latents joint`)."""
         model, h = self.model, self.model.cfg.hidden
         # the views' token merge comes from the cache when there is one (it reads only the rows it has not seen);
         # a match-only policy merges no view, so neither path reads the latent batch then
@@ -156,7 +160,9 @@ class _InlineScorer:
             merged = self.view_cache.merged(model, self.env, np.concatenate(rows), self.dtype)
         with_views = merged is None and not model.cfg.match_only
         joint_views = None if joint is None else [j.views for j in joint]
-        pano = panorama_batch(self.env, rows, locs, self.dtype, match, with_views=with_views, joint_views=joint_views)
+        pano = panorama_batch(
+            self.env, rows, locs, self.dtype, match, with_views=with_views, joint_views=joint_views, device=self.device
+        )
         cand = model.encode_panorama(pano, merged).float()  # [r, C, H]
         r, c = cand.shape[:2]
         first = self.cands.append(cand.reshape(r * c, h))
@@ -169,18 +175,20 @@ class _InlineScorer:
         graph = graph_batch(feats, [st.gmap.distances for st in sts], nodes)
         if joint is not None:
             lat = [j.instruction for j in joint]
-            self.mem = model.encode_instruction(instruction_batch_of(lat, self.env.store.d_model, self.dtype))
+            self.mem = model.encode_instruction(
+                instruction_batch_of(lat, self.env.store.d_model, self.dtype, self.device)
+            )
         elif self.mem_rows != run:
             # the running episodes' instruction memory, re-gathered only when an episode has ended since the
             # last step (the gather copies every layer's keys/values)
-            self.mem, self.mem_rows = self.memory.select(torch.tensor(run)), run
+            self.mem, self.mem_rows = self.memory.select(torch.tensor(run, device=self.device)), run
         local = None
         if model.cfg.dynamic_fusion:
             cn = np.zeros(pano.mask.shape, np.int64)
             for j, nodes_j in enumerate(log.cand_node[s0:]):
                 cn[j, : len(nodes_j)] = nodes_j
-            local = LocalBatch(cand, pano.mask, torch.from_numpy(cn))
-        return model.score_nodes(graph, self.mem, local).float(), graph.action_mask
+            local = LocalBatch(cand, pano.mask, torch.from_numpy(cn).to(self.device))
+        return model.score_nodes(graph, self.mem, local).float().cpu(), graph.action_mask.cpu()
 
 
 def _log(log: DecisionLog, recipes, run, sts, cands, rows, locs, match, feats, labels, joint) -> None:

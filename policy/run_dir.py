@@ -96,6 +96,8 @@ def resume_run(
         model.load_state_dict(state.get("model", tensors))
         opt.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["torch_rng"])
+        if "cuda_rng" in state and next(model.parameters()).is_cuda:
+            torch.cuda.set_rng_state(state["cuda_rng"])
     except (RuntimeError, ValueError, KeyError, TypeError) as e:
         raise InputError(
             run_dir / OPT, f"does not fit this policy ({type(e).__name__}: {str(e).splitlines()[0][:200]})"

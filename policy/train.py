@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pipeline.common.device import require_device
 from pipeline.common.errors import InputError
 from pipeline.common.jsonio import atomic_write_bytes
 from pipeline.common.memory import HeapTrimmer
@@ -246,6 +247,7 @@ def train_policy(
     """Train into run directory `out` (see the module docstring); `resume` continues from out/last.*. `images`
     and `backbone_path`: where `cfg.latents == "joint"` finds the store's image source and frozen VLM."""
     _threads(cfg)
+    device = require_device(cfg.device)
     data, latents, out = DataDir(data_dir), LatentStore(store), Path(out)
     if cfg.policy.n_query != latents.n_query:  # it used to fail inside the first rollout
         raise InputError(
@@ -268,7 +270,7 @@ def train_policy(
         joint = JointEncoder.open(latents, data_dir, images, backbone_path)
     env = NavEnv(data, latents, blind=cfg.blind, joint=joint)
     torch.manual_seed(cfg.seed)
-    model = build_policy(cfg.policy, latents.d_model).train()
+    model = build_policy(cfg.policy, latents.d_model).to(device).train()  # drawn on the CPU: same weights anywhere
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
     with ExitStack() as held:  # the run directory's lock, released on every exit
         loop = open_run(out, cfg, latents, model, opt, resume, held, inputs=(data_dir,))

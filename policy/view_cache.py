@@ -7,6 +7,7 @@ import torch
 from torch import Tensor
 
 from policy.env import NavEnv
+from policy.features import device_of
 from policy.variants import Policy
 
 
@@ -35,7 +36,8 @@ class ViewEmbeddingCache:
         keys = [int(r) for r in rows]
         missing = [r for r in dict.fromkeys(keys) if r not in self._slot]
         if missing or self._table is None:  # an empty first call still makes the table (the merge's dtype)
-            new = model.merge_views(torch.from_numpy(env.view_latents(np.asarray(missing, np.int64))).to(dtype))
+            latents = torch.from_numpy(env.view_latents(np.asarray(missing, np.int64)))
+            new = model.merge_views(latents.to(device_of(model), dtype))
             n, need = len(self._slot), len(self._slot) + len(missing)
             if self._table is None or need > len(self._table):
                 table = new.new_empty(max(2 * need, 256), new.shape[1])
@@ -44,4 +46,4 @@ class ViewEmbeddingCache:
                 self._table = table
             self._table[n:need] = new
             self._slot.update((r, n + i) for i, r in enumerate(missing))
-        return self._table[torch.tensor([self._slot[r] for r in keys], dtype=torch.long)]
+        return self._table[torch.tensor([self._slot[r] for r in keys], dtype=torch.long, device=self._table.device)]

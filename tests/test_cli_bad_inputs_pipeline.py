@@ -507,6 +507,12 @@ def _(root, bb):
     return c._replace(args=[*c.args, "--latents", "joint"], bad="--latents")
 
 
+@case("cli_evaluate_device_with_predictions")
+def _(root, bb):
+    c = _preds(root, GT, "goes with --checkpoint")
+    return c._replace(args=[*c.args, "--device", "cuda"], bad="--device")
+
+
 @case("conn_is_a_fifo")
 def _(root, bb):
     data = _line(root)

@@ -180,6 +180,18 @@ def _(root, request):
     return _train(root, "iterations", "positive int, got 0", "--iterations", "0")
 
 
+@case("train_device_cuda_without_a_gpu")  # it would end in a traceback from torch
+def _(root, request):
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a CUDA device")
+    return _train(root, "--set device", "no CUDA device", "--set", "device=cuda")
+
+
+@case("train_device_unknown")
+def _(root, request):
+    return _train(root, "device", "expected one of cpu, cuda, got 'tpu'", "--set", "device=tpu")
+
+
 @case("train_batch_size_zero")
 def _(root, request):
     return _train(root, "batch_size", "positive int, got 0", "--set", "batch_size=0")
@@ -630,6 +642,20 @@ def _(root, request):
 def _(root, request):
     c = _eval(root, "--allow-partial", "goes with --predictions")
     return c._replace(args=[*c.args, "--allow-partial"])
+
+
+@case("eval_checkpoint_device_cuda_without_a_gpu")  # it would end in a traceback from torch
+def _(root, request):
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a CUDA device")
+    c = _eval(root, "--device", "no CUDA device")
+    return c._replace(args=[*c.args, "--device", "cuda"])
+
+
+@case("eval_checkpoint_device_unknown")
+def _(root, request):
+    c = _eval(root, "--device", "expected one of cpu, cuda")
+    return c._replace(args=[*c.args, "--device", "tpu"])
 
 
 def _write_test_split(root: Path) -> None:

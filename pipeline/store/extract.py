@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.common import numerics
+from pipeline.common.device import DEVICES, require_device
 from pipeline.common.errors import InputError, check_int
 from pipeline.common.jsonio import atomic_write_json, read_json
 from pipeline.common.precision import default_compute_dtype
@@ -74,7 +75,7 @@ class ExtractConfig:
     def __post_init__(self) -> None:
         check_int(self.workers, WHERE, "workers", 0)
         check_int(self.batch_size, WHERE, "batch_size", 1)
-        for name, allowed in (("dtype", DTYPES), ("device", ("cpu", "cuda"))):
+        for name, allowed in (("dtype", DTYPES), ("device", DEVICES)):
             if getattr(self, name) not in allowed:
                 raise InputError(
                     WHERE, f"expected one of {', '.join(allowed)}, got {getattr(self, name)!r}", field=name
@@ -203,8 +204,7 @@ def check_compute(cfg: ExtractConfig) -> None:
     100,000 processes would take the machine down rather than fail."""
     import torch
 
-    if cfg.device == "cuda" and not torch.cuda.is_available():
-        raise InputError("--set device", "is cuda, but torch sees no CUDA device here (a CPU build, or no GPU)")
+    require_device(cfg.device)
     if cfg.scheduler is None:
         have, unit = (
             (torch.cuda.device_count(), "GPUs") if cfg.device == "cuda" else (len(os.sched_getaffinity(0)), "cores")
