@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from policy.batch import GraphBatch, InstructionBatch, PanoramaBatch
+from policy.batch import GraphBatch, InstructionBatch, PanoramaBatch, to_device
 from policy.config import PolicyConfig
 from policy.model import GASAPolicy, count_parameters, policy_flops
 
@@ -40,14 +40,21 @@ OFFICIAL_MS = {"fp32": 501.0, "bf16": 373.0}  # issue 5: official policy, same s
 OFFICIAL_OPT_MS = 165.0  # issue 5: its AdamW (unfused) + clipping
 
 
+def _sync() -> None:
+    if torch.cuda.is_initialized():  # GPU kernels run asynchronously: time them to their end
+        torch.cuda.synchronize()
+
+
 def timed(fn: Callable[[], object], repeats: int, warmup: int = 2) -> float:
     """Median wall time of fn() in ms."""
     for _ in range(warmup):
         fn()
     times = []
     for _ in range(repeats):
+        _sync()
         t0 = time.perf_counter()
         fn()
+        _sync()
         times.append((time.perf_counter() - t0) * 1e3)
     return statistics.median(times)
 
@@ -57,7 +64,10 @@ def gemm_gflops(dtype: torch.dtype, size: int = 2048, repeats: int = 5) -> float
     return 2 * size**3 / timed(lambda: a @ b, repeats) / 1e6
 
 
-def make_inputs(gen: torch.Generator) -> tuple[InstructionBatch, PanoramaBatch, dict[str, torch.Tensor]]:
+def make_inputs(
+    gen: torch.Generator, device: str = "cpu"
+) -> tuple[InstructionBatch, PanoramaBatch, dict[str, torch.Tensor]]:
+    """The inputs drawn on the CPU from `gen` (the same on any device), then moved to `device`."""
     instr = InstructionBatch(torch.randn(B, L, D_LLM, generator=gen), torch.ones(B, L, dtype=torch.bool))
     pano = PanoramaBatch(
         torch.randn(B, C, 32, D_LLM, generator=gen),
@@ -75,7 +85,8 @@ def make_inputs(gen: torch.Generator) -> tuple[InstructionBatch, PanoramaBatch, 
         "old_nodes": torch.randn(B, N - 1 - C, 768, generator=gen),  # embeddings from earlier steps
         "target": torch.zeros(B, dtype=torch.long),  # STOP is always choosable
     }
-    return instr, pano, graph
+    dev = torch.device(device)
+    return to_device(instr, dev), to_device(pano, dev), {k: v.to(dev) for k, v in graph.items()}
 
 
 def decision_loss(model: GASAPolicy, memory, pano: PanoramaBatch, g: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -86,14 +97,15 @@ def decision_loss(model: GASAPolicy, memory, pano: PanoramaBatch, g: dict[str, t
     return F.cross_entropy(logits, g["target"], reduction="sum") / B
 
 
-def bench_config(attention: str, dtype: str, repeats: int, steps: int) -> dict[str, float]:
+def bench_config(attention: str, dtype: str, repeats: int, steps: int, device: str = "cpu") -> dict[str, float]:
+    """Every timing of the module docstring for one kernel and dtype, on `device` ("cpu" | "cuda")."""
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
-    model = GASAPolicy(PolicyConfig(attention=attention), D_LLM).train()
+    model = GASAPolicy(PolicyConfig(attention=attention), D_LLM).to(device).train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-5, weight_decay=0.01, fused=True)
-    instr, pano, g = make_inputs(gen)
+    instr, pano, g = make_inputs(gen, device)
     autocast: Callable[[], AbstractContextManager] = (
-        (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if dtype == "bf16" else nullcontext
+        (lambda: torch.autocast(torch.device(device).type, dtype=torch.bfloat16)) if dtype == "bf16" else nullcontext
     )
 
     def forward() -> torch.Tensor:

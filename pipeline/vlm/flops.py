@@ -38,20 +38,25 @@ def layer_flops(t: Transformer, tokens: int) -> float:
     return proj + scores + ffn
 
 
-def vit_flops() -> float:
+def vit_flops(vit: Transformer = VIT_G, tokens: int = VIT_TOKENS, patch_pixels: int = PATCH_PIXELS) -> float:
     """EVA-CLIP ViT-g/14 at 224 px (~521 GFLOPs)."""
-    patch_embed = 2 * (VIT_TOKENS - 1) * PATCH_PIXELS * VIT_G.width
-    return patch_embed + VIT_G.layers * layer_flops(VIT_G, VIT_TOKENS)
+    patch_embed = 2 * (tokens - 1) * patch_pixels * vit.width
+    return patch_embed + vit.layers * layer_flops(vit, tokens)
 
 
-def qformer_flops(text_tokens: int = 16, queries: int = 32) -> float:
+def qformer_flops(
+    text_tokens: int = 16,
+    queries: int = 32,
+    qformer: Transformer = QFORMER,
+    cross_layers: int = QFORMER.layers // 2,
+    d_img: int = VIT_G.width,
+    img_tokens: int = VIT_TOKENS,
+) -> float:
     """Q-former over 32 queries + the query text; cross-attention to 257 image tokens in every 2nd layer."""
     tokens = queries + text_tokens
-    self_part = QFORMER.layers * layer_flops(QFORMER, tokens)
-    w, d_img = QFORMER.width, VIT_G.width
-    cross = (QFORMER.layers // 2) * (
-        2 * queries * 2 * w * w + 2 * VIT_TOKENS * 2 * d_img * w + 4 * queries * VIT_TOKENS * w
-    )
+    self_part = qformer.layers * layer_flops(qformer, tokens)
+    w = qformer.width
+    cross = cross_layers * (2 * queries * 2 * w * w + 2 * img_tokens * 2 * d_img * w + 4 * queries * img_tokens * w)
     return self_part + cross
 
 
@@ -64,5 +69,24 @@ def llm_flops(preset: str, tokens: int = 40) -> float:
 def view_flops(preset: str, llm_tokens: int = 40) -> dict[str, float]:
     """FLOPs of one cached view latent, by stage."""
     parts = {"vit": vit_flops(), "qformer": qformer_flops(), "llm": llm_flops(preset, llm_tokens)}
+    parts["total"] = sum(parts.values())
+    return parts
+
+
+def config_view_flops(config, llm_tokens: int = 40, text_tokens: int = 16) -> dict[str, float]:
+    """`view_flops` of any InstructBLIP with a FlanT5 encoder, from its transformers `InstructBlipConfig` (the
+    same formulas; for the `flant5-xl` architecture it equals `view_flops("flant5-xl")`)."""
+    v, q, t = config.vision_config, config.qformer_config, config.text_config
+    vit = Transformer(v.num_hidden_layers, v.hidden_size, v.intermediate_size, 2, v.hidden_size)
+    img_tokens = (v.image_size // v.patch_size) ** 2 + 1
+    qformer = Transformer(q.num_hidden_layers, q.hidden_size, q.intermediate_size, 2, q.hidden_size)
+    cross = -(-q.num_hidden_layers // q.cross_attention_frequency)  # layers i with i % frequency == 0
+    gated = 3 if t.feed_forward_proj.startswith("gated") else 2
+    llm = Transformer(t.num_layers, t.d_model, t.d_ff, gated, t.num_heads * t.d_kv)
+    parts = {
+        "vit": vit_flops(vit, img_tokens, v.patch_size**2 * 3),
+        "qformer": qformer_flops(text_tokens, config.num_query_tokens, qformer, cross, v.hidden_size, img_tokens),
+        "llm": llm.layers * layer_flops(llm, llm_tokens),
+    }
     parts["total"] = sum(parts.values())
     return parts
