@@ -87,8 +87,10 @@ def main() -> None:
     sha = hashlib.sha256(blob).hexdigest()
     decisions = sum(len(t["trajectory"]) for t in preds)  # path length, an upper bound of the decisions
     rate = flops / seconds / 1e9
-    print(f"{cpu_name()}; torch {torch.__version__}, {torch.get_num_threads()} threads; fp32 GEMM 2048^3 peak "
-          f"{peak:.0f} GFLOP/s before, {peak_after:.0f} after")
+    print(
+        f"{cpu_name()}; torch {torch.__version__}, {torch.get_num_threads()} threads; fp32 GEMM 2048^3 peak "
+        f"{peak:.0f} GFLOP/s before, {peak_after:.0f} after"
+    )
     print(
         f"greedy XL evaluation: {len(eps)} val_unseen episodes, batch {args.batch}, in {seconds:.1f} s = "
         f"{len(eps) / seconds:.2f} episodes/s ({decisions} trajectory points)"
