@@ -162,15 +162,23 @@ def train_policy(
     latents: Latents = None,
     images: JointImages = "demo",
     backbone_path: BackbonePath = None,
+    nproc: Annotated[int, opt("data-parallel: N local processes, one thread each (docs/training.md)")] = 1,
 ) -> None:
     """Train the GASA graph policy with BC + DAgger on the cached latents."""
     from policy.config import TrainConfig
-    from policy.train import train_policy as run
+    from policy.launch import TrainJob, check_nproc, launch
 
     paths = {"init_from": init_from and str(init_from), "aug_path": aug and str(aug)}
     cfg = from_cli(TrainConfig, set_, preset, "train", iterations=iterations, seed=seed, latents=latents, **paths)
+    check_nproc(nproc, cfg)
+    if nproc > 1:
+        raise SystemExit(launch(TrainJob(cfg, store, data_dir, out, resume, images, backbone_path), nproc))
+    from policy.distributed import shard_from_env
+    from policy.train import train_policy as run
+
     summary = run(cfg, store, data_dir, out, resume=resume, images=images, backbone_path=backbone_path)
-    typer.echo(summary.table())
+    if shard_from_env().main:  # under torchrun: rank 0 reports
+        typer.echo(summary.table())
 
 
 @command()

@@ -8,6 +8,8 @@ loss, when asked for, is the log replayed in one batched pass (`policy.replay`).
 - "expl_sample": DUET's exploration DAgger: greedy, but a uniformly random allowed action (STOP included) with
   probability 1 - `expl_max_ratio`;
   both take the expert's action instead with probability `expert_mix` (DAgger's beta, Ross et al. 2011);
+  their random draws come from one generator per episode (`draws`), so an episode's actions do not depend on
+  its batch-mates (a data-parallel rank rolls out a slice of the batch: `policy.distributed`);
 - "argmax": greedy evaluation.
 Every mode labels each decision with `policy.env.expert_action` (DUET's rule). With joint latents (`NavEnv.joint`,
 `--latents joint`) each step first encodes its decisions' joint prompts, teacher forcing included, and the log
@@ -85,10 +87,12 @@ def rollout(
     expl_max_ratio: float = 0.6,
     expert_mix: float = 0.0,
     view_cache: ViewEmbeddingCache | None = None,
+    draws: list[np.random.Generator] | None = None,
 ) -> RolloutResult:
     """Run one batch of episodes to the end (see the module docstring); `with_loss` defaults to training modes.
     `view_cache`: reuse the views' token merge across decisions and calls (eval mode only). `bf16` None = where
-    bf16 is native (`pipeline.common.precision`).
+    bf16 is native (`pipeline.common.precision`). `draws`: the sampling modes' generator per episode (None:
+    seeded from one draw of torch's RNG, so `torch.manual_seed` still fixes the rollout).
 
     The whole rollout runs inside ONE autocast region: autocast caches the bf16 copy of every weight for the
     region, so each weight is cast once per rollout (and its gradient copied back once), not at every step.
@@ -97,9 +101,14 @@ def rollout(
         raise ValueError(f"rollout: feedback must be one of {FEEDBACKS}, got {feedback!r}")
     bf16 = bf16_is_fast() if bf16 is None else bf16
     with_loss = feedback != "argmax" if with_loss is None else with_loss
+    if feedback in ("sample", "expl_sample") and draws is None:
+        base = int(torch.randint(0, 2**62, (), dtype=torch.int64))
+        draws = [np.random.default_rng([base, i]) for i in range(len(episodes))]
+    if draws is not None and len(draws) != len(episodes):
+        raise ValueError(f"rollout: {len(draws)} draws for {len(episodes)} episodes")
     with autocast_context(bf16)():
         states, decisions, log = _collect(
-            model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, expert_mix, view_cache
+            model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, expert_mix, view_cache, draws
         )
         loss = replay_loss(model, env, episodes, log, bf16) if with_loss else torch.zeros(())
     return RolloutResult(loss, states, decisions, log)
@@ -209,27 +218,35 @@ def _log(log: DecisionLog, recipes, run, sts, cands, rows, locs, match, feats, l
         log.labels.append(labels[j])
 
 
-def _explore(probs: Tensor, action_mask: Tensor, expl_max_ratio: float) -> list[int]:
-    """DUET `expl_sample`: the greedy action, or with probability 1 - expl_max_ratio a uniformly random allowed
-    one. Draws from torch's RNG (seeded by the run) so a rollout stays repeatable."""
-    explore = torch.rand(len(probs)) > expl_max_ratio
-    pick = torch.multinomial(action_mask.float(), 1).squeeze(1)
-    return torch.where(explore, pick, probs.argmax(-1)).tolist()
+def _sample(probs: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Inverse-CDF draws of one action per row of `probs` [r, 1 + k] (zeros past a row's nodes) from uniforms `u`
+    [r]: the first action whose cumulative probability exceeds u x the row's total, never a zero-probability one."""
+    cdf = np.cumsum(probs, axis=-1, dtype=np.float64)
+    picked = (cdf <= (u * cdf[:, -1])[:, None]).sum(-1)
+    last = probs.shape[1] - 1 - np.argmax(probs[:, ::-1] > 0, axis=-1)  # u x total can round up to the total
+    return np.minimum(picked, last)
 
 
-def _actions(feedback: str, labels, probs, action_mask, expl_max_ratio: float, expert_mix: float) -> list[int]:
+def _explore(probs: Tensor, action_mask: Tensor, u: np.ndarray, expl_max_ratio: float) -> list[int]:
+    """DUET `expl_sample`: the greedy action, or with probability 1 - expl_max_ratio (u[:, 0]) a uniformly random
+    allowed one (u[:, 1])."""
+    allowed = action_mask.numpy()
+    pick = _sample(allowed.astype(np.float64), u[:, 1])
+    return np.where(u[:, 0] > expl_max_ratio, pick, probs.argmax(-1).numpy()).tolist()
+
+
+def _actions(feedback: str, labels, probs, action_mask, u, expl_max_ratio: float, expert_mix: float) -> list[int]:
+    """The running episodes' actions; `u` [r, 3]: each one's uniforms of this step (sample / explore, pick, mix)."""
     if feedback == "teacher":
         actions = labels
     elif feedback == "sample":
-        actions = torch.multinomial(probs, 1).squeeze(1).tolist()
+        actions = _sample(probs.numpy(), u[:, 0]).tolist()
     elif feedback == "expl_sample":
-        actions = _explore(probs, action_mask, expl_max_ratio)
+        actions = _explore(probs, action_mask, u, expl_max_ratio)
     else:
         actions = probs.argmax(-1).tolist()
     if expert_mix > 0 and feedback in ("sample", "expl_sample"):
-        # drawn only when enabled, so the default keeps its RNG stream (and its weights, bit for bit)
-        expert = (torch.rand(len(labels)) < expert_mix).tolist()
-        actions = [lab if e else int(a) for a, lab, e in zip(actions, labels, expert, strict=True)]
+        actions = [lab if e < expert_mix else int(a) for a, lab, e in zip(actions, labels, u[:, 2], strict=True)]
     return [int(a) for a in actions]
 
 
@@ -243,8 +260,9 @@ def _end(env: NavEnv, st: EpisodeState, to_best_stop: bool = True) -> None:
 
 
 @torch.no_grad()
-def _collect(model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, expert_mix, view_cache):
-    """Step all episodes, logging each decision; the model is called only when it chooses (not "teacher")."""
+def _collect(model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, expert_mix, view_cache, draws):
+    """Step all episodes, logging each decision; the model is called only when it chooses (not "teacher"). A
+    sampling step draws 3 uniforms from each running episode's generator in `draws`, whatever it uses."""
     training = feedback != "argmax"
     goal_stops = feedback in ("teacher", "sample")  # else the predicted STOP ends the episode
     dtype = torch.bfloat16 if bf16 else torch.float32
@@ -274,7 +292,8 @@ def _collect(model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, ex
             logits, action_mask = scorer(run, sts, rows, locs, match, feats, k, log, joint)
             probs = logits.softmax(-1)
             log.inline_ce.extend(F.cross_entropy(logits, torch.tensor(labels), reduction="none").tolist())
-        actions = _actions(feedback, labels, probs, action_mask, expl_max_ratio, expert_mix)
+        u = None if draws is None else np.stack([draws[i].random(3) for i in run])  # [r, 3]
+        actions = _actions(feedback, labels, probs, action_mask, u, expl_max_ratio, expert_mix)
         for j, st in enumerate(sts):
             log.viewpoint.append(st.viewpoint)
             log.view_index.append(st.view_index)

@@ -13,8 +13,14 @@ With an augmentation file each iteration then repeats 1-3 on augmentation batche
 alternating train/aug environments). Every `eval_every` iterations: greedy evaluation of `eval_splits`,
 last/best checkpoints, one line of metrics.jsonl and learning_curve.png (`policy.run_dir`).
 
-Episode order is a pure function of (seed, batch number), and the checkpoint carries the optimizer and torch
-RNG states, so `resume=True` reproduces an uninterrupted run bit for bit.
+Episode order is a pure function of (seed, batch number), a DAgger episode's sampled actions one of (seed,
+batch number, position in the batch) and the weights (`policy.distributed.episode_draws`), and the checkpoint
+carries the optimizer and torch RNG states, so `resume=True` reproduces an uninterrupted run bit for bit.
+
+Data-parallel (`policy.distributed`; `torchrun` or `train-policy --nproc N`): each rank rolls out and backwards
+its slice of every batch, the gradients are summed across ranks before the step, evaluation is sharded too, and
+rank 0 alone writes the run directory. With dropout 0, N ranks give the single process's losses and weights up
+to float rounding; with dropout on, the same distribution (`rank_rng`).
 """
 
 from __future__ import annotations
@@ -45,6 +51,17 @@ from policy.checkpoint import (
     write_config,
 )
 from policy.config import TrainConfig
+from policy.distributed import (
+    SOLO,
+    RankLost,
+    Shard,
+    all_reduce_gradients,
+    broadcast,
+    episode_draws,
+    gather,
+    process_group,
+    rank_rng,
+)
 from policy.env import NavEnv
 from policy.match import require_aligned_store
 from policy.predict import predict, score_predictions
@@ -116,28 +133,35 @@ def iteration_backward(
     batches: tuple[list[Episode], list[Episode]],
     cfg: TrainConfig,
     max_slots: int | None = None,
+    shard: Shard = SOLO,
+    draws: list[np.random.Generator] | None = None,
 ) -> tuple[float, int]:
     """Backward of one iteration's loss with bounded memory: collect both rollouts (`batches` = the BC batch,
     the DAgger batch), then replay their logs over `loss_chunks`, calling backward per chunk (the gradients add
     up to those of the whole sum). Returns the loss value and the number of rollout episodes. `max_slots` None =
-    `loss_chunk_slots` of the width."""
-    bc_eps, dagger_eps = batches
+    `loss_chunk_slots` of the width. `draws`: the DAgger batch's generator per episode (None: from torch's RNG).
+
+    `shard`: this rank takes its slice of each global batch and divides by the GLOBAL batch size, so the ranks'
+    losses and gradients sum to the single process's; the value and count returned are this rank's part."""
+    bc_all, dagger_all = batches
+    bc_eps, dagger_eps = shard.take(bc_all), shard.take(dagger_all)
     max_slots = loss_chunk_slots(model.cfg.hidden) if max_slots is None else max_slots
     kw = {"max_steps": cfg.max_steps, "bf16": cfg.bf16, "with_loss": False}
     bc_log = rollout(model, env, bc_eps, "teacher", **kw).log
-    terms = [(bc_eps, bc_log, 1.0 if cfg.mode == "bc" else cfg.bc_weight)]
+    terms = [(bc_eps, bc_log, 1.0 if cfg.mode == "bc" else cfg.bc_weight, len(bc_all))]
     if cfg.mode == "bc":
         n = len(bc_eps)
     else:
         if cfg.official_loss:
             terms = []
-        log = dagger_rollout(model, env, dagger_eps, cfg, **kw).log
-        terms.append((dagger_eps, log, 1.0))
+        mine = None if draws is None else shard.take(draws)
+        log = dagger_rollout(model, env, dagger_eps, cfg, draws=mine, **kw).log
+        terms.append((dagger_eps, log, 1.0, len(dagger_all)))
         n = len(bc_eps) + len(dagger_eps)
     total = 0.0
-    for eps, log, weight in terms:
+    for eps, log, weight, n_global in terms:
         for lo, hi in loss_chunks(log, len(eps), max_slots):
-            loss = replay_loss(model, env, eps[lo:hi], log.subset(lo, hi), cfg.bf16) * (weight / len(eps))
+            loss = replay_loss(model, env, eps[lo:hi], log.subset(lo, hi), cfg.bf16) * (weight / n_global)
             if loss.requires_grad:
                 loss.backward()
             total += float(loss.detach())
@@ -208,12 +232,17 @@ def _check_instructions(store: LatentStore, episodes: list[Episode], source: str
         )
 
 
-def _evaluate(model: Policy, env: NavEnv, data: DataDir, cfg: TrainConfig) -> dict[str, dict[str, float]]:
+def _evaluate(
+    model: Policy, env: NavEnv, data: DataDir, cfg: TrainConfig, shard: Shard = SOLO
+) -> dict[str, dict[str, float]]:
+    """Greedy metrics per eval split; each rank predicts its slice of the split and every rank scores all of
+    them (the same numbers on every rank, so the best-checkpoint choice needs no broadcast)."""
     out = {}
     for split in cfg.eval_splits:
         eps = data.episodes(split)[: cfg.eval_limit or None]
-        preds = predict(model, env, eps, batch_size=cfg.eval_batch_size, bf16=cfg.bf16, max_steps=cfg.max_steps)
-        out[split] = score_predictions(split, preds, eps, data).metrics
+        mine = shard.take(eps)
+        preds = predict(model, env, mine, batch_size=cfg.eval_batch_size, bf16=cfg.bf16, max_steps=cfg.max_steps)
+        out[split] = score_predictions(split, gather(preds, shard), eps, data).metrics
     return out
 
 
@@ -244,8 +273,21 @@ def train_policy(
     backbone_path: Path | None = None,
 ) -> TrainSummary:
     """Train into run directory `out` (see the module docstring); `resume` continues from out/last.*. `images`
-    and `backbone_path`: where `cfg.latents == "joint"` finds the store's image source and frozen VLM."""
+    and `backbone_path`: where `cfg.latents == "joint"` finds the store's image source and frozen VLM. Under
+    torchrun's environment (WORLD_SIZE > 1) this process is one rank of a data-parallel run."""
     _threads(cfg)
+    with process_group() as shard:
+        try:
+            return _train_ranked(cfg, store, data_dir, out, resume, progress, images, backbone_path, shard)
+        except RankLost as e:  # one line naming the run (`command_boundary` prints an OSError's file and text)
+            raise RankLost(e.errno, f"{e.strerror}; it can continue with --resume", str(out)) from None
+
+
+def _train_ranked(cfg, store, data_dir, out, resume, progress, images, backbone_path, shard: Shard) -> TrainSummary:
+    if shard.world > cfg.batch_size:  # a rank without episodes would have no loss to backward
+        raise InputError(
+            "--nproc", f"{shard.world} processes need batch_size >= {shard.world}, got batch_size={cfg.batch_size}"
+        )
     data, latents, out = DataDir(data_dir), LatentStore(store), Path(out)
     if cfg.policy.n_query != latents.n_query:  # it used to fail inside the first rollout
         raise InputError(
@@ -270,17 +312,36 @@ def train_policy(
     torch.manual_seed(cfg.seed)
     model = build_policy(cfg.policy, latents.d_model).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
-    with ExitStack() as held:  # the run directory's lock, released on every exit
-        loop = open_run(out, cfg, latents, model, opt, resume, held, inputs=(data_dir,))
-        return _train_loop(cfg, out, latents, data, env, model, opt, loop, train_eps, aug_eps, progress)
+    with ExitStack() as held:  # the run directory's lock (rank 0's), released on every exit
+        loop = open_run(out, cfg, latents, model, opt, resume, held, inputs=(data_dir,)) if shard.main else {}
+        loop = _same_start(model, opt, loop, shard)
+        return _train_loop(cfg, out, latents, data, env, model, opt, loop, train_eps, aug_eps, progress, shard)
 
 
-def _train_loop(cfg, out, latents, data, env, model, opt, loop, train_eps, aug_eps, progress) -> TrainSummary:
-    """The iterations after `loop["iteration"]` of the run that holds `out` (steps 1-3 of the module docstring)."""
-    write_config(out, cfg, latents)
+def _same_start(model: Policy, opt: torch.optim.Optimizer, loop: dict, shard: Shard) -> dict:
+    """Rank 0's starting state on every rank: weights, optimizer, torch RNG and loop state, whether the run is
+    fresh, `init_from` or resumed (rank 0 alone opened the run directory). Returns the loop state."""
+    if shard.world == 1:
+        return loop
+    state = {"model": model.state_dict(), "optimizer": opt.state_dict(), "rng": torch.get_rng_state(), "loop": loop}
+    state = broadcast(state if shard.main else None, shard)
+    if not shard.main:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["rng"])
+    return state["loop"]
+
+
+def _train_loop(
+    cfg, out, latents, data, env, model, opt, loop, train_eps, aug_eps, progress, shard: Shard = SOLO
+) -> TrainSummary:
+    """The iterations after `loop["iteration"]` of the run that holds `out` (steps 1-3 of the module docstring);
+    rank 0 alone writes `out`."""
+    if shard.main:
+        write_config(out, cfg, latents)
     start, episodes, train_s = loop["iteration"], 0, 0.0
     last_loss, final_metrics = float("nan"), {}
-    bar, task = _progress(progress, cfg.iterations, start)
+    bar, task = _progress(progress and shard.main, cfg.iterations, start)
     rollouts = 1 if cfg.mode == "bc" else 2
     # BC warm-up: sampled rollouts of a random policy wander for max_steps and teach it to stop late; teacher
     # forcing first gives DAgger a policy whose mistakes are worth correcting (batch numbering is unchanged)
@@ -298,7 +359,11 @@ def _train_loop(cfg, out, latents, data, env, model, opt, loop, train_eps, aug_e
                 bs = [[pool[i] for i in batch_at(len(pool), cfg.batch_size, k, cfg.seed, stream)] for k in ks]
                 opt.zero_grad(set_to_none=True)
                 phase = warm if it <= cfg.bc_warmup else cfg
-                last_loss, n = iteration_backward(model, env, (bs[0], bs[-1]), phase)
+                draws = episode_draws(cfg.seed, stream, ks[-1], len(bs[-1]))
+                with rank_rng(shard):
+                    part = iteration_backward(model, env, (bs[0], bs[-1]), phase, shard=shard, draws=draws)
+                last_loss, n = all_reduce_gradients(model.parameters(), shard, part)
+                n = int(n)
                 apply_gradients(model, opt, cfg.grad_clip)
                 trim()  # the iteration's freed activations, once RSS has crept (pipeline/common/memory.py)
                 episodes += n
@@ -307,19 +372,19 @@ def _train_loop(cfg, out, latents, data, env, model, opt, loop, train_eps, aug_e
             train_s += time.perf_counter() - t0
             bar.update(task, completed=it, loss=last_loss, eps=episodes / max(train_s, 1e-9))
             if it % cfg.eval_every == 0 or it == cfg.iterations:
-                final_metrics = _evaluate(model, env, data, cfg)
+                final_metrics = _evaluate(model, env, data, cfg, shard)
                 score = final_metrics[cfg.best_split][cfg.best_metric]
                 mean_loss = loop["loss_sum"] / max(loop["loss_n"], 1)
                 loop.update(loss_sum=0.0, loss_n=0)
-                if score > loop["best"]:
+                best = score > loop["best"]
+                if best:
                     loop.update(best=score, best_iteration=it, best_metrics=final_metrics)
-                    save_weights(out / BEST, model, cfg, latents, it)
-                line = json.dumps({"iteration": it, "loss": mean_loss, "splits": final_metrics}) + "\n"
-                atomic_write_bytes(out / METRICS_FILE, (out / METRICS_FILE).read_bytes() + line.encode())
-                write_curve(out)
-                # last: a kill before this leaves the previous training state, and resume drops the line above
-                save_checkpoint(out, model, opt, cfg, latents, it, {k: v for k, v in loop.items() if k != "iteration"})
-                log.info("iteration %d: loss %.3f, %s %s %.2f", it, mean_loss, cfg.best_split, cfg.best_metric, score)
+                if shard.main:
+                    _write_eval(out, model, opt, cfg, latents, it, loop, best, mean_loss, final_metrics)
+                if shard.main:
+                    log.info(
+                        "iteration %d: loss %.3f, %s %s %.2f", it, mean_loss, cfg.best_split, cfg.best_metric, score
+                    )
     done = cfg.iterations - start
     return TrainSummary(
         run_dir=out,
@@ -334,3 +399,14 @@ def _train_loop(cfg, out, latents, data, env, model, opt, loop, train_eps, aug_e
         vlm_seconds=env.joint.seconds if env.joint is not None else 0.0,
         vlm_decisions=env.joint.decisions if env.joint is not None else 0,
     )
+
+
+def _write_eval(out, model, opt, cfg, latents, it, loop, best, mean_loss, metrics) -> None:
+    """One evaluation's files: best.safetensors if `best`, a metrics.jsonl line, the curve, then the checkpoint."""
+    if best:
+        save_weights(out / BEST, model, cfg, latents, it)
+    line = json.dumps({"iteration": it, "loss": mean_loss, "splits": metrics}) + "\n"
+    atomic_write_bytes(out / METRICS_FILE, (out / METRICS_FILE).read_bytes() + line.encode())
+    write_curve(out)
+    # last: a kill before this leaves the previous training state, and resume drops the line above
+    save_checkpoint(out, model, opt, cfg, latents, it, {k: v for k, v in loop.items() if k != "iteration"})

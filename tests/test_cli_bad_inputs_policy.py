@@ -682,6 +682,16 @@ def _(root, request):
     return _train(root, "--set threads", "at most", "--set", "threads=100000")
 
 
+@case("train_nproc_zero")
+def _(root, request):
+    return _train(root, "--nproc", "positive int, got 0", "--nproc", "0")
+
+
+@case("train_nproc_past_the_batch")  # a rank without episodes would have no loss to backward
+def _(root, request):
+    return _train(root, "--nproc", "3 processes need batch_size >= 3", "--nproc", "3")
+
+
 @case("train_step_table_too_small")  # it used to end in an IndexError inside the first rollout
 def _(root, request):
     return _train(root, "policy.step_table", "must exceed max_steps=15", "--set", "policy.step_table=2")

@@ -45,6 +45,25 @@ def _presets(prefix: str) -> list[str]:
     return lines
 
 
+# prose after a section's table: how a command runs, where no config field says it
+NOTES = {
+    "train": """### Data-parallel training
+
+`train-policy --nproc N` trains one policy on N local processes, one torch thread each unless
+`OMP_NUM_THREADS` or `threads` says otherwise (`policy.launch`); `torchrun --nproc-per-node N -m cli
+train-policy ...` runs the same ranks under torchrun (several machines included; `gloo` on CPU, `nccl` on
+CUDA). Every rank computes the same global batches and rolls out and backwards its contiguous slice of each;
+the gradients are summed across ranks once per iteration, each rank's loss divided by the global batch size,
+so N ranks train the single process's policy (same episodes, same order, the losses equal to float rounding;
+with dropout on, the same distribution: `policy.distributed`). Evaluation is sharded too; rank 0 alone
+writes the run directory, and `--resume` continues on any number of ranks (on the same number, bit for bit).
+When a rank dies the run ends with one line, e.g. `error: rank 1 of 2 exited (signal 9, SIGKILL); the run in
+RUN_DIR can continue with --resume`, and exit code 1. `batch_size` must be at least N. Speed:
+docs/performance.md.
+""",
+}
+
+
 def render() -> str:
     from pipeline.store.extract import ExtractConfig
     from pipeline.tuning.stage1 import Stage1Config
@@ -63,6 +82,8 @@ def render() -> str:
         if prefix:
             out += ["Presets (`--preset`):", "", *_presets(prefix), ""]
         out += [*_table(cls), ""]
+        if prefix in NOTES:
+            out += [NOTES[prefix]]
     return "\n".join(out)
 
 

@@ -15,8 +15,10 @@ from pipeline.store.synthetic import write_random_store
 from policy.config import PolicyConfig, TrainConfig
 from policy.train import train_policy
 
-# sha256 (16 hex) of the weights below, seen on: AMD EPYC with AVX-512 + AVX512-BF16; AMD EPYC with AVX2 only
-GOLDEN = "1b7209100e11c71e"
+# sha256 (16 hex) of the weights below. The run is BC + DAgger: since the DAgger rollout draws from one
+# generator per episode (policy.distributed.episode_draws) it is 9089d668f48d0e6f, seen on AMD EPYC with AVX2
+# only; the stream before it gave 1b7209100e11c71e there and on AMD EPYC with AVX-512 + AVX512-BF16
+GOLDEN = "9089d668f48d0e6f"
 
 
 def _weights_hash(path) -> str:
