@@ -15,9 +15,11 @@ from pipeline.store.synthetic import write_random_store
 from policy.config import PolicyConfig, TrainConfig
 from policy.train import train_policy
 
-# sha256 (16 hex) of the weights below by DAgger loss, seen on: "replay": AMD EPYC with AVX-512 + AVX512-BF16,
-# AMD EPYC with AVX2 only; "inline" (the default since issue 37): AMD EPYC with AVX2 only
-GOLDEN = {"inline": "971f4866216504bf", "replay": "1b7209100e11c71e"}
+# sha256 (16 hex) of the weights below (BC + DAgger), by DAgger loss. The DAgger rollout draws from one generator
+# per episode (policy.distributed.episode_draws) since issue 37, and "inline" (the default) trains on the
+# rollout's own forwards: both seen on AMD EPYC with AVX2 only. The stream before gave 1b7209100e11c71e for
+# "replay" there and on AMD EPYC with AVX-512 + AVX512-BF16.
+GOLDEN = {"inline": "a98cd838b33c7ad6", "replay": "9089d668f48d0e6f"}
 
 
 def _weights_hash(path) -> str:
