@@ -15,8 +15,8 @@ Shapes (issue 37): B 8 episodes, 4 candidates, 60 instruction tokens, 20 graph n
   embedding + global policy per decision, the instruction re-projected at every cross-attention of every
   decision), one backward, clip 40, AdamW (torch's default, for-loop on CPU). Ours (`policy/train.py`): the
   teacher rollout needs no model call and its log is replayed in one batched forward (`policy/replay.py`);
-  the sampled rollout trains on its own forwards (`dagger_loss` "inline", the default; the instruction
-  projected once per episode), or ("replay") decides with no-grad forwards and is replayed like the teacher's;
+  the sampled rollout decides with no-grad forwards and is replayed like the teacher's (`dagger_loss`
+  "replay", the default), or ("inline") trains on its own forwards, the instruction projected once per episode;
   a backward per loss, clip 40, fused AdamW. Both of ours are measured.
 - step: one decision trained on its own (forward, backward, clip, AdamW).
 - FLOPs: counted by `torch.utils.flop_counter.FlopCounterMode` on one iteration / step of each (matmuls,

@@ -137,10 +137,11 @@ class TrainConfig:
     # with this probability and the policy's otherwise (0 = official: the policy's always), so its states stay
     # nearer the path; the labels are the expert's at every decision either way
     expert_mix: float = 0.0
-    # how the DAgger rollout's loss is computed: "inline" = from the forwards that chose its actions, kept for
-    # backward (official; one forward less per decision, memory grows with the rollout); "replay" = its log
-    # replayed in batched chunks of bounded memory (`policy.train.loss_chunks`; for large batches)
-    dagger_loss: str = "inline"
+    # how the DAgger rollout's loss is computed: "replay" = its log replayed in batched chunks of bounded memory
+    # (`policy.train.loss_chunks`), GEMMs as tall as all its decisions; "inline" = from the forwards that chose its
+    # actions, kept for backward (the official code's way: one forward less per decision, memory grows with the
+    # rollout). On a 2-core AVX2 CPU inline is x1.25 faster at batch 8 and x0.85 at the official batch 2
+    dagger_loss: str = "replay"
     max_steps: int = 15  # decisions per episode (max_action_len)
     eval_every: int = 2_500  # iterations between evaluations + checkpoints (official: 2500)
     eval_splits: tuple[str, ...] = ("val_seen", "val_unseen")  # splits evaluated greedily at each eval

@@ -16,8 +16,8 @@ from policy.config import PolicyConfig, TrainConfig
 from policy.train import train_policy
 
 # sha256 (16 hex) of the weights below (BC + DAgger), by DAgger loss. The DAgger rollout draws from one generator
-# per episode (policy.distributed.episode_draws) since issue 37, and "inline" (the default) trains on the
-# rollout's own forwards: both seen on AMD EPYC with AVX2 only. The stream before gave 1b7209100e11c71e for
+# per episode (policy.distributed.episode_draws) since issue 37 ("inline" trains on the rollout's own forwards):
+# both seen on AMD EPYC with AVX2 only. The stream before gave 1b7209100e11c71e for
 # "replay" there and on AMD EPYC with AVX-512 + AVX512-BF16.
 GOLDEN = {"inline": "a98cd838b33c7ad6", "replay": "9089d668f48d0e6f"}
 
