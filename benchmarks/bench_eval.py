@@ -87,18 +87,16 @@ def main() -> None:
     sha = hashlib.sha256(blob).hexdigest()
     decisions = sum(len(t["trajectory"]) for t in preds)  # path length, an upper bound of the decisions
     rate = flops / seconds / 1e9
+    peak = max(peak, peak_after)  # the attainable rate: a shared machine's moves
     print(
         f"{cpu_name()}; torch {torch.__version__}, {torch.get_num_threads()} threads; fp32 GEMM 2048^3 peak "
-        f"{peak:.0f} GFLOP/s before, {peak_after:.0f} after"
+        f"{peak:.0f} GFLOP/s (the higher of before and after)"
     )
     print(
         f"greedy XL evaluation: {len(eps)} val_unseen episodes, batch {args.batch}, in {seconds:.1f} s = "
         f"{len(eps) / seconds:.2f} episodes/s ({decisions} trajectory points)"
     )
-    print(
-        f"matmul FLOPs {flops / 1e9:.0f} G -> {rate:.0f} GFLOP/s over the wall time = {rate / peak:.0%} of the peak "
-        f"before ({rate / max(peak, peak_after):.0%} of the higher one)"
-    )
+    print(f"matmul FLOPs {flops / 1e9:.0f} G -> {rate:.0f} GFLOP/s over the wall time = {rate / peak:.0%} of the peak")
     print(
         f"profile: {mm_us / total_us:.0%} of op time in matmuls, {flops / (mm_us / 1e6) / 1e9:.0f} GFLOP/s inside "
         f"them = {flops / (mm_us / 1e6) / 1e9 / peak:.0%} of the peak"

@@ -228,7 +228,9 @@ def counted_flops(fn: Callable[[], object]) -> int:
     return int(counter.get_total_flops())
 
 
-def measure(harness, steps: int, repeats: int, autocast, peak: float) -> dict[str, float]:
+def measure(harness, steps: int, repeats: int, autocast) -> dict[str, float]:
+    """Counted FLOPs, median ms and GFLOP/s of one iteration and one step of `harness`."""
+
     def iteration() -> None:
         with autocast():
             harness.iteration(steps)
@@ -242,7 +244,6 @@ def measure(harness, steps: int, repeats: int, autocast, peak: float) -> dict[st
     out["step_ms"] = timed(step, repeats, warmup=1)
     for k in ("iteration", "step"):
         out[f"{k}_gflops_per_s"] = out[f"{k}_flops"] / out[f"{k}_ms"] / 1e6
-        out[f"{k}_share_of_peak"] = out[f"{k}_gflops_per_s"] / peak
     return out
 
 
@@ -273,19 +274,24 @@ def run(repo: Path, steps: int, repeats: int, dtypes: list[str] | None) -> dict[
         print("bf16: not native on this CPU, not measured (emulated bf16 GEMMs run at ~1% of fp32)")
     results: dict[str, object] = {"cpu": cpu_name(), "threads": torch.get_num_threads(), "steps": steps}
     for dtype in dtypes:
-        peak = gemm_gflops(torch.float32 if dtype == "fp32" else torch.bfloat16)
+        torch_dtype = torch.float32 if dtype == "fp32" else torch.bfloat16
         autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if dtype == "bf16" else contextlib.nullcontext
-        official = measure(
-            OfficialHarness(img, policy, torch.Generator().manual_seed(0)), steps, repeats, autocast, peak
-        )
-        ours = {
-            loss: measure(OursHarness(torch.Generator().manual_seed(0), steps, loss), steps, repeats, autocast, peak)
-            for loss in ("replay", "inline")
+        runs = {
+            "official": lambda: OfficialHarness(img, policy, torch.Generator().manual_seed(0)),
+            "replay": lambda: OursHarness(torch.Generator().manual_seed(0), steps, "replay"),
+            "inline": lambda: OursHarness(torch.Generator().manual_seed(0), steps, "inline"),
         }
-        # the peak again after both, so a machine that slowed down mid-run shows
-        peak_after = gemm_gflops(torch.float32 if dtype == "fp32" else torch.bfloat16)
-        results[dtype] = {"gemm_peak_gflops": [peak, peak_after], "official": official, "ours": ours}
-        print(f"\n[{dtype}] GEMM 2048^3 peak {peak:.0f} GFLOP/s before, {peak_after:.0f} after")
+        measured, peaks = {}, [gemm_gflops(torch_dtype)]
+        for name, make in runs.items():  # the peak between runs too: a shared machine's rate moves
+            measured[name] = measure(make(), steps, repeats, autocast)
+            peaks.append(gemm_gflops(torch_dtype))
+        peak = max(peaks)  # the attainable rate; shares against it are the conservative ones
+        for r in measured.values():
+            for k in ("iteration", "step"):
+                r[f"{k}_share_of_peak"] = r[f"{k}_gflops_per_s"] / peak
+        official, ours = measured.pop("official"), measured
+        results[dtype] = {"gemm_peak_gflops": peaks, "official": official, "ours": ours}
+        print(f"\n[{dtype}] GEMM 2048^3 peak {', '.join(f'{p:.0f}' for p in peaks)} GFLOP/s (before, after each)")
         print(f"  {'':<14}{'iteration ms':>14}{'GFLOPs':>9}{'% peak':>8}{'step ms':>10}{'GFLOPs':>9}{'% peak':>8}")
         for name, r in (("official", official), *((f"ours, {k}", v) for k, v in ours.items())):
             print(
@@ -296,7 +302,7 @@ def run(repo: Path, steps: int, repeats: int, dtypes: list[str] | None) -> dict[
         for k, r in ours.items():
             print(
                 f"  ours ({k}) vs official: iteration x{official['iteration_ms'] / r['iteration_ms']:.2f} "
-                f"(FLOPs x{official['iteration_flops'] / r['iteration_flops']:.2f} fewer), "
+                f"(FLOPs official / ours x{official['iteration_flops'] / r['iteration_flops']:.2f}), "
                 f"step x{official['step_ms'] / r['step_ms']:.2f}"
             )
     return results
