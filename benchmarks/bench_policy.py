@@ -35,9 +35,9 @@ def main() -> None:
     from pipeline.store.synthetic import write_random_store
     from policy.config import PolicyConfig, TrainConfig
     from policy.env import NavEnv
+    from policy.iteration import apply_gradients, batch_at, iteration_backward
     from policy.model import GASAPolicy
     from policy.predict import predict
-    from policy.train import apply_gradients, batch_at, iteration_backward
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data-dir", type=Path, default=REPO.parent / "shared" / "data" / "R2R")

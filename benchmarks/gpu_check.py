@@ -10,7 +10,7 @@ Measures, on the device:
   with random weights, so MFU = views/s x `pipeline.vlm.flops.config_view_flops` / peak;
 - model: one training iteration of the policy alone at the shapes of issue 5 (`bench_model.py`: B 8, 4
   candidates, 60 instruction tokens, 20 nodes, d_llm 2048, H 768: BC + DAgger backward, one AdamW step);
-- train: iterations/s of the real training step (`policy.train.iteration_backward` + `apply_gradients`: both
+- train: iterations/s of the real training step (`policy.iteration.iteration_backward` + `apply_gradients`: both
   rollouts, the replayed loss, AdamW) at the official shapes (batch 2, d_llm 2048, the default PolicyConfig) on
   the tiny demo world, and the hours of the official schedule (200k iterations, each a train and an
   augmentation step, as run_r2r_xl.sh with --aug) against the official 86.9 h;
@@ -198,8 +198,8 @@ def check_train_eval(device: torch.device, sizes: dict, root: Path) -> dict:
     from pipeline.store.latents import LatentStore
     from policy.config import PolicyConfig, TrainConfig
     from policy.env import NavEnv
+    from policy.iteration import apply_gradients, batch_at, iteration_backward
     from policy.predict import predict
-    from policy.train import apply_gradients, batch_at, iteration_backward
     from policy.variants import build_policy
 
     data_dir, store = _world(root, sizes["d_llm"])

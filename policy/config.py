@@ -138,7 +138,7 @@ class TrainConfig:
     # nearer the path; the labels are the expert's at every decision either way
     expert_mix: float = 0.0
     # how the DAgger rollout's loss is computed: "replay" = its log replayed in batched chunks of bounded memory
-    # (`policy.train.loss_chunks`), GEMMs as tall as all its decisions; "inline" = from the forwards that chose its
+    # (`policy.iteration.loss_chunks`), GEMMs as tall as all its decisions; "inline" = from the forwards that chose its
     # actions, kept for backward (the official code's way: one forward less per decision, memory grows with the
     # rollout). On a 2-core AVX2 CPU inline is x1.25 faster at batch 8 and x0.85 at the official batch 2
     dagger_loss: str = "replay"

@@ -2,7 +2,7 @@
 collectives the training loop needs, and the random streams that keep N ranks equal to one process.
 
 A run of N processes (ranks; `torchrun` or `train-policy --nproc N`, `policy.launch`) trains one policy. Every
-rank computes the same global batches (`policy.train.batch_at` is a pure function of seed and batch number),
+rank computes the same global batches (`policy.iteration.batch_at` is a pure function of seed and batch number),
 rolls out and backwards its contiguous slice of each (`Shard.take`: rank order is batch order), and the
 gradients are summed by `all_reduce_gradients` once per iteration. Each rank divides its loss terms by the
 GLOBAL batch size, so the sum is the gradient of the single-process loss, and every rank then clips and steps
@@ -10,7 +10,7 @@ the same gradient: the weights stay equal on every rank without a broadcast.
 
 Why not `DistributedDataParallel`: DDP hooks `forward()`, while the loss pass calls the policy's
 `encode_panorama`, `encode_instruction` and `score_nodes`, and it backwards once per loss chunk, a number that
-differs between ranks (`policy.train.loss_chunks`); its reducer would fire on no backward or on the wrong one.
+differs between ranks (`policy.iteration.loss_chunks`); its reducer would fire on no backward or on the wrong one.
 One bucketed all-reduce after the last backward is the same average, exactly and without hooks.
 
 A collective that fails (a rank died, or stopped answering for `TIMEOUT`) raises `RankLost`.

@@ -101,7 +101,7 @@ def rollout(
     `loss` is the sum of their cross-entropies, as the official rollout (one forward per decision, its dropout
     draws the loss's); `with_loss` is then implied. The same function of the weights as the replay, without its
     second forward (a sampled iteration at the official shapes: 27% fewer FLOPs), but the graph of every decision
-    stays alive until backward: memory grows with the rollout (the replay is chunked, `policy.train.loss_chunks`).
+    stays alive until backward: memory grows with the rollout (the replay is chunked, `policy.iteration.loss_chunks`).
 
     The whole rollout runs inside ONE autocast region: autocast caches the bf16 copy of every weight for the
     region, so each weight is cast once per rollout (and its gradient copied back once), not at every step.

@@ -16,9 +16,10 @@ from pipeline.store.latents import LatentStore
 from pipeline.store.synthetic import write_random_store
 from policy.config import PolicyConfig, TrainConfig, load_train_config
 from policy.env import NavEnv
+from policy.iteration import batch_at, dagger_rollout
 from policy.model import GASAPolicy
 from policy.rollout import rollout
-from policy.train import batch_at, dagger_rollout, train_policy
+from policy.train import train_policy
 from tests.conftest import REPO
 
 TINY = PolicyConfig(hidden=32, heads=2, ffn=64, pano_layers=1, graph_layers=2)
@@ -162,7 +163,7 @@ def test_augmentation_file_is_mixed_in(grid_dir, tmp_path):
 
 @pytest.mark.parametrize("mode", ["bc+dagger", "bc", "official", "expl_sample", "dynamic_fusion"])
 def test_chunked_backward_gives_the_gradients_of_the_whole_loss(grid_dir, store, mode):
-    from policy.train import iteration_backward
+    from policy.iteration import iteration_backward
 
     data, latents = DataDir(grid_dir), LatentStore(store)
     env = NavEnv(data, latents)
@@ -199,16 +200,16 @@ def test_chunked_backward_gives_the_gradients_of_the_whole_loss(grid_dir, store,
 
 
 def test_bc_warmup_runs_teacher_rollouts_only_then_the_mode(grid_dir, store, tmp_path, monkeypatch):
-    import policy.train as train_mod
+    import policy.iteration as iteration_mod
 
     feedbacks: list[str] = []
-    real = train_mod.rollout
+    real = iteration_mod.rollout
 
     def spy(model, env, episodes, feedback, **kw):
         feedbacks.append(feedback)
         return real(model, env, episodes, feedback, **kw)
 
-    monkeypatch.setattr(train_mod, "rollout", spy)
+    monkeypatch.setattr(iteration_mod, "rollout", spy)
     cfg = TrainConfig(iterations=3, batch_size=2, eval_every=3, eval_limit=1, bc_warmup=2, policy=TINY)
     summary = train_policy(cfg, store, grid_dir, tmp_path / "run", progress=False)
     # iterations 1-2: one teacher rollout each (2 episodes); iteration 3: teacher + sample (4 episodes)
@@ -276,8 +277,8 @@ def test_init_from_starts_from_another_runs_weights(grid_dir, store, tmp_path):
 def test_loss_chunks_fit_the_slot_budget():
     import numpy as np
 
+    from policy.iteration import loss_chunks
     from policy.replay import DecisionLog
-    from policy.train import loss_chunks
 
     log = DecisionLog()
     # episode: (decisions, nodes incl. STOP at its largest map)
