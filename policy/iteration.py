@@ -106,7 +106,8 @@ def iteration_backward(
         if cfg.dagger_loss == "inline":  # backward at once: its graph is freed before the BC replay builds one
             res = dagger_rollout(model, env, dagger_eps, cfg, draws=mine, **kw, grad=True)
             loss = res.loss / len(dagger_all)
-            loss.backward()
+            if loss.requires_grad:  # as the replay's: a rollout of no decision has no graph
+                loss.backward()
             total += float(loss.detach())
         else:
             log = dagger_rollout(model, env, dagger_eps, cfg, draws=mine, **kw).log
