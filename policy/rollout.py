@@ -120,9 +120,10 @@ def rollout(
     if draws is not None and len(draws) != len(episodes):
         raise ValueError(f"rollout: {len(draws)} draws for {len(episodes)} episodes")
     with autocast_context(bf16, device_of(model).type)():
-        states, decisions, log, inline = _collect(
-            model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, expert_mix, view_cache, grad, draws
-        )
+        with torch.set_grad_enabled(grad):  # off for collecting, unless its forwards carry the loss
+            states, decisions, log, inline = _collect(
+                model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, expert_mix, view_cache, grad, draws
+            )
         replayed = with_loss and not grad
         loss = replay_loss(model, env, episodes, log, bf16) if replayed else inline
     return RolloutResult(loss, states, decisions, log)
@@ -159,7 +160,7 @@ class _RowTable:
 
 
 class _InlineScorer:
-    """The model's logits at each decision of a rollout, in collection order (with gradients where `_collect`
+    """The model's logits at each decision of a rollout, in collection order (with gradients where the rollout
     enables them): the candidates' embeddings of every decision so far stay in one table, and `node_embeddings`
     reads the log's recipes."""
 
@@ -287,20 +288,14 @@ def _end(env: NavEnv, st: EpisodeState, to_best_stop: bool = True) -> None:
 def _collect(model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, expert_mix, view_cache, grad, draws):
     """Step all episodes, logging each decision; the model is called only when it chooses (not "teacher"). A
     sampling step draws 3 uniforms from each running episode's generator in `draws`, whatever it uses. Returns
-    the states, the decisions taken, the log and (with `grad`) the summed cross-entropy of the logits."""
-    with torch.set_grad_enabled(grad):
-        args = (feedback, max_steps, bf16, expl_max_ratio, expert_mix, view_cache, draws)
-        return _collect_steps(model, env, episodes, *args)
-
-
-def _collect_steps(model, env, episodes, feedback, max_steps, bf16, expl_max_ratio, expert_mix, view_cache, draws):
+    the states, the decisions taken, the log and (with `grad`, under which the caller enables autograd) the
+    summed cross-entropy of the logits."""
     training = feedback != "argmax"
     goal_stops = feedback in ("teacher", "sample")  # else the predicted STOP ends the episode
     dtype = torch.bfloat16 if bf16 else torch.float32
     states = env.reset(episodes)
     log = DecisionLog()
     recipes: list[dict[int, list[tuple[int, int]]]] = [{} for _ in states]  # per episode: node -> [(s', c')]
-    grad = torch.is_grad_enabled()
     scorer = None if feedback == "teacher" else _InlineScorer(model, env, episodes, dtype, view_cache, grad)
     decisions, inline = 0, torch.zeros(())
     for t in range(max_steps):
