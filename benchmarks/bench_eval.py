@@ -32,8 +32,7 @@ MATMULS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::matmul", "aten::linear
 
 
 def main() -> None:
-    from bench_model import gemm_gflops
-    from bench_vs_official import cpu_name
+    from bench_model import gemm_gflops, machine
 
     from pipeline.r2r.datadir import DataDir
     from pipeline.store.latents import LatentStore
@@ -89,7 +88,7 @@ def main() -> None:
     rate = flops / seconds / 1e9
     peak = max(peak, peak_after)  # the attainable rate: a shared machine's moves
     print(
-        f"{cpu_name()}; torch {torch.__version__}, {torch.get_num_threads()} threads; fp32 GEMM 2048^3 peak "
+        f"{machine()}; torch {torch.__version__}, {torch.get_num_threads()} threads; fp32 GEMM 2048^3 peak "
         f"{peak:.0f} GFLOP/s (the higher of before and after)"
     )
     print(

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -57,6 +58,13 @@ def timed(fn: Callable[[], object], repeats: int, warmup: int = 2) -> float:
         _sync()
         times.append((time.perf_counter() - t0) * 1e3)
     return statistics.median(times)
+
+
+def machine() -> str:
+    """The CPU's model name, the cores this process may use and the load: what a timing's reader needs to know."""
+    lines = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
+    name = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name")), "?")
+    return f"{name}, {len(os.sched_getaffinity(0))} cores, load {' / '.join(f'{x:.1f}' for x in os.getloadavg())}"
 
 
 def gemm_gflops(dtype: torch.dtype, size: int = 2048, repeats: int = 5) -> float:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import sys
 import tempfile
@@ -22,18 +21,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench_model import machine  # noqa: E402  (the benchmarks' one machine line)
+
 from pipeline.mp3d import cubemap  # noqa: E402
 from pipeline.mp3d.render import CHUNK, Camera, SkyboxRenderer, discretized_rays  # noqa: E402
 from pipeline.mp3d.skybox import load_skybox  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 REF = SHARED / "mattersim_render"
-
-
-def machine() -> str:
-    lines = Path("/proc/cpuinfo").read_text().splitlines()
-    name = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name")), "?")
-    return f"{name}, {len(os.sched_getaffinity(0))} cores, load {' / '.join(f'{x:.1f}' for x in os.getloadavg())}"
 
 
 def accuracy() -> None:

@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import platform
 import shlex
 import sys
 import tempfile
@@ -42,7 +41,20 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import torch
-from bench_model import D_LLM, B, C, L, N, batched_inputs, batched_loss, decision_loss, gemm_gflops, make_inputs, timed
+from bench_model import (
+    D_LLM,
+    B,
+    C,
+    L,
+    N,
+    batched_inputs,
+    batched_loss,
+    decision_loss,
+    gemm_gflops,
+    machine,
+    make_inputs,
+    timed,
+)
 from torch.utils.flop_counter import FlopCounterMode
 
 from policy.config import PolicyConfig
@@ -247,21 +259,13 @@ def measure(harness, steps: int, repeats: int, autocast) -> dict[str, float]:
     return out
 
 
-def cpu_name() -> str:
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown CPU"
-
-
 def run(repo: Path, steps: int, repeats: int, dtypes: list[str] | None) -> dict[str, object]:
     from pipeline.common.precision import bf16_is_fast
 
     dtypes = dtypes or (["fp32", "bf16"] if bf16_is_fast() else ["fp32"])
     img, policy = build_official(repo)
     official_params = sum(p.numel() for p in (*img.parameters(), *policy.parameters()))
-    print(f"{cpu_name()}; torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(f"{machine()}; torch {torch.__version__}, {torch.get_num_threads()} threads")
     print(
         f"shapes: B {B}, {C} candidates, {L} instruction tokens, {N} nodes, LLM width {D_LLM}, H 768, "
         f"{steps} decisions per rollout"
@@ -272,7 +276,7 @@ def run(repo: Path, steps: int, repeats: int, dtypes: list[str] | None) -> dict[
     )
     if "bf16" not in dtypes:
         print("bf16: not native on this CPU, not measured (emulated bf16 GEMMs run at ~1% of fp32)")
-    results: dict[str, object] = {"cpu": cpu_name(), "threads": torch.get_num_threads(), "steps": steps}
+    results: dict[str, object] = {"cpu": machine(), "threads": torch.get_num_threads(), "steps": steps}
     for dtype in dtypes:
         torch_dtype = torch.float32 if dtype == "fp32" else torch.bfloat16
         autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if dtype == "bf16" else contextlib.nullcontext
