@@ -125,9 +125,10 @@ def panorama_batch(
     joint_views: Sequence[np.ndarray] | None = None,
     device: torch.device = CPU,
 ) -> PanoramaBatch:
-    """The padded candidates of each decision, on `device` (filled on the CPU, then copied there once). `with_views` False: no view latents are read (None), for a
-    caller that brings `merge_views` itself (a `ViewEmbeddingCache`) or a match-only policy. `joint_views`: each
-    decision's [c, Q, D] joint latents (`--latents joint`) instead of the store's rows."""
+    """The padded candidates of each decision, on `device` (filled on the CPU, then copied there once).
+    `with_views` False: no view latents are read (None), for a caller that brings `merge_views` itself (a
+    `ViewEmbeddingCache`) or a match-only policy. `joint_views`: each decision's [c, Q, D] joint latents
+    (`--latents joint`) instead of the store's rows."""
     b, c = len(rows), round_up(max(len(r) for r in rows), CAND_BUCKET)
     loc = np.zeros((b, c, LOC_DIM), dtype=np.float32)
     mask = np.zeros((b, c), dtype=bool)

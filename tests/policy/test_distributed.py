@@ -20,33 +20,16 @@ import pytest
 import torch
 from conftest import REPO, write_grid_dir
 from safetensors.torch import load_file
-from test_train_kill import canonical
+from test_train_kill import PRESET as KILL_PRESET
+from test_train_kill import RUN_FILES, canonical
 
 from pipeline.store.synthetic import write_random_store
 from policy.config import load_train_config
 from policy.distributed import Shard, episode_draws
 from policy.train import train_policy
 
-PRESET = {
-    "iterations": 6,
-    "batch_size": 4,
-    "lr": 1e-3,
-    "eval_every": 1,
-    "eval_limit": 2,
-    "eval_batch_size": 4,
-    "threads": 1,
-    "seed": 3,
-    "policy": {
-        "hidden": 32,
-        "heads": 2,
-        "ffn": 64,
-        "pano_layers": 1,
-        "graph_layers": 2,
-        "dropout": 0.0,
-        "feat_dropout": 0.0,
-    },
-}
-RUN_FILES = ("last.safetensors", "last.opt.pt", "best.safetensors", "metrics.jsonl", "config.json")
+# the kill-and-resume test's tiny run (dropout 0), with a batch that 2 ranks split and a checkpoint per iteration
+PRESET = {**KILL_PRESET, "iterations": 6, "batch_size": 4, "eval_every": 1}
 
 
 @pytest.fixture(scope="module")
