@@ -77,7 +77,11 @@ def official_import_path(repo: Path) -> Iterator[None]:
 
     src = repo / "map_nav_src"
     if not (src / "models" / "NavGPT_model.py").is_file():
-        sys.exit(f"error: {repo}: no map_nav_src/models/NavGPT_model.py; expected a GengzeZhou/NavGPT-2 checkout")
+        print(
+            f"error: {repo}: no map_nav_src/models/NavGPT_model.py; expected a GengzeZhou/NavGPT-2 checkout",
+            file=sys.stderr,
+        )
+        sys.exit(2)  # bad input: the project's exit code for it
 
     def load_model(*_a, **_k):
         raise RuntimeError("stand-in: the frozen VLM is not built by this benchmark")
